@@ -211,8 +211,10 @@ def _summary(recipe, out: Path, recs: list[dict], fails: list[str], elapsed: flo
     size = generator.folder_bytes(out)
     lines = [f"--- {recipe.name}: generated {n} trajectories in {elapsed:.1f} s"]
     if n and elapsed > 0:
-        lines.append(f"    throughput: {n / elapsed:.2f} traj/s, {steps / elapsed:.0f} steps/s, "
-                     f"{psteps / elapsed:.3g} particle-steps/s")
+        lines.append(f"    throughput: {n / elapsed:.2f} traj/s ({3600 * n / elapsed:.0f} traj/h), "
+                     f"{steps / elapsed:.0f} steps/s, {psteps / elapsed:.3g} particle-steps/s; "
+                     f"the whole recipe ({recipe.total()} trajectories) at this rate: "
+                     f"{recipe.total() * elapsed / n / 60:.1f} min")
     fams: dict[str, int] = {}
     for r in recs:
         fams[r.get("family", "?")] = fams.get(r.get("family", "?"), 0) + 1
@@ -221,7 +223,11 @@ def _summary(recipe, out: Path, recs: list[dict], fails: list[str], elapsed: flo
     lines.append(f"    re-drawn after blow-up: {rej} (see {out}/logs/rejections.jsonl)")
     if fails:
         lines.append(f"    FAILED: {len(fails)} trajectories (see {out}/logs/generate.log)")
-    lines.append(f"    on disk: {_human(size)} in {out}")
+    frames = sum(r.get("frames", 0) for r in recs)
+    traj_dir = out / "trajectories"
+    per_frame = (f", {generator.folder_bytes(traj_dir) / frames:,.0f} bytes/frame"
+                 if frames and traj_dir.is_dir() else "")
+    lines.append(f"    on disk: {_human(size)} in {out}{per_frame}")
     if finalized:
         lines.append(f"    complete: {recipe.splits}; check with "
                      f"`python -m torchmix.io validate {out}`")

@@ -298,7 +298,7 @@ def generate_trajectory(recipe: Recipe, out: Path, task: Task, device: str = "cp
                "family": sc.name, "fluid_count": sc.particle_count + ne, "emitted_count": ne,
                "wall_count": int(len(sample.wall_x)) + nb, "body_count": nb,
                "phase_count": sc.phase_count,
-               "steps": (sim["frames"] - 1) * sim["write_every"],
+               "steps": (sim["frames"] - 1) * sim["write_every"], "frames": sim["frames"],
                "seconds": time.perf_counter() - t0, "bytes": final.stat().st_size,
                "device": str(device), "rejections": len(rejections), **diag}
         _append_jsonl(out / LOG_DIR / "trajectories.jsonl", rec)

@@ -153,8 +153,10 @@ class Recipe:
 
     @property
     def fingerprint(self) -> str:
-        """sha256 of the resolved recipe: equal fingerprints make equal datasets."""
-        text = json.dumps(self.to_dict(), sort_keys=True)
+        """sha256 of the resolved recipe: equal fingerprints make equal datasets. The
+        families' order is part of it (the draw of a trajectory's family depends on it)."""
+        text = json.dumps({**self.to_dict(), "family_order": list(self.families)},
+                          sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
 
     @property

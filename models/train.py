@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder (metadata.json + splits)")
     p.add_argument("--out", default="runs/gns", help="run folder (checkpoints, logs)")
     p.add_argument("--steps", type=int, default=100_000, help="total training steps")
+    p.add_argument("--minutes", type=float, default=0.0,
+                   help="wall-clock budget: after this many minutes validate, checkpoint "
+                        "and stop (0: off; --resume continues)")
     p.add_argument("--batch-size", type=int, default=2, help="windows per step (per rank)")
     p.add_argument("--lr", type=float, default=1e-4, help="initial learning rate")
     p.add_argument("--lr-final", type=float, default=1e-6, help="learning rate floor")
@@ -259,6 +262,20 @@ def _lr_lambda(lr: float, lr_final: float, decay_steps: float):
 # ---------------------------------------------------------------------------------
 # the loop
 # ---------------------------------------------------------------------------------
+def _out_of_time(t0: float, minutes: float, world: int, device: torch.device) -> bool:
+    """True once ``minutes`` of wall time have passed since ``t0`` (all ranks agree)."""
+    if minutes <= 0:
+        return False
+    late = time.perf_counter() - t0 > 60.0 * minutes
+    if world > 1:
+        import torch.distributed as dist
+
+        flag = torch.tensor([float(late)], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        late = bool(flag.item() > 0)
+    return late
+
+
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train as configured by :func:`build_parser`'s arguments; returns the last losses."""
     from tqdm import tqdm
@@ -343,14 +360,15 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         step += 1
         bar.update(1)
         row = None
-        if step % args.log_every == 0 or step == args.steps:
+        final = step == args.steps or _out_of_time(t0, args.minutes, world, device)
+        if step % args.log_every == 0 or final:
             row = {"step": step, "epoch": sampler.epoch(step - 1),
                    "lr": opt.param_groups[0]["lr"], "loss": float(loss.detach()),
                    "loss_acc": float(loss_acc.detach()),
                    "loss_alpha": float(loss_alpha.detach()),
                    "grad_norm": float(gnorm), "seconds": time.perf_counter() - t0}
             bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
-        if step % args.val_every == 0 or step == args.steps:
+        if step % args.val_every == 0 or final:
             if rank == 0:
                 val = validate(model, case, args.data, device, args.val_windows,
                                args.val_trajectories, args.val_rollout_steps)
@@ -365,8 +383,10 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if row is not None and rank == 0:
             log.write(row)
             last_row = row
-        if rank == 0 and (step % args.ckpt_every == 0 or step == args.steps):
+        if rank == 0 and (step % args.ckpt_every == 0 or final):
             checkpoint(step, last)
+        if final:
+            break
     bar.close()
     if log is not None:
         log.close()

@@ -153,6 +153,22 @@ def test_trajectory_seeds_reproducible_and_distinct():
 # ---------------------------------------------------------------------------------
 # end to end
 # ---------------------------------------------------------------------------------
+def test_fingerprint_depends_on_family_order():
+    """A trajectory's family is drawn by its position in the recipe's family list, so
+    reordering the families makes another dataset and must change the fingerprint."""
+    import tomllib
+
+    from datagen.recipe import find_recipe
+
+    raw = tomllib.loads(find_recipe("quickstart").read_text())
+    assert len(raw["families"]) >= 2
+    swapped = {**raw, "families": dict(reversed(list(raw["families"].items())))}
+    a, b = check_recipe(raw), check_recipe(swapped)
+    assert a.to_dict() == b.to_dict()  # same content (dicts compare unordered)...
+    assert a.fingerprint != b.fingerprint  # ...but not the same draws
+    assert check_recipe(raw).fingerprint == a.fingerprint
+
+
 def test_quickstart_end_to_end(reference):
     rep = tio.validate(reference, full=True)
     assert rep.ok, str(rep)

@@ -101,6 +101,18 @@ def test_resume_continues_the_same_run(tiny_data, tmp_path):
     torch.testing.assert_close(losses("a"), losses("b"), rtol=1e-5, atol=1e-8)
 
 
+def test_minutes_budget_stops_with_a_checkpoint(tiny_data, tmp_path):
+    """--minutes: past the wall budget the run validates, checkpoints and stops early;
+    --resume then continues from that step."""
+    train(_args(tiny_data, tmp_path, "--steps", "1000", "--minutes", "1e-6",
+                "--val-every", "500", "--log-every", "500"))
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ck["step"] == 1
+    assert (tmp_path / "best.pt").exists()  # validated at the stop
+    train(_args(tiny_data, tmp_path, "--steps", "3", "--resume"))
+    assert torch.load(tmp_path / "last.pt", weights_only=False)["step"] == 3
+
+
 def test_flux_head_conserves_phase_volume(tiny_data):
     ds = tio.TrajectoryDataset(tiny_data, "test")
     from models.case import Case, dalpha_std_from_split

@@ -5,7 +5,9 @@ it prints particle-steps per second, time per step and per 30 Hz frame, mean pre
 iterations, density error, per-phase volume drift, peak memory per particle and the
 device. ``--paper`` adds the paper's 3D dam break (about 203k particles, dt = 1 ms)
 and its 6.7 s per frame on a GTX 1080 as the peer; ``--conservation STEPS`` runs a
-long 2D dam break and prints the volume drift of each phase over time.
+long 2D dam break and prints the volume drift of each phase over time. ``--grad`` measures
+what autograd costs: the no-grad forward (the peer), a recording forward, and forward +
+backward through a short rollout with each pressure-gradient mode and with checkpointing.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ import time
 import torch
 
 from . import scenes
-from .solver import step
+from .solver import Simulator, step
+from .state import State
 
 PAPER_SECONDS_PER_FRAME = 6.7  # Table 2, dam break 203k, IISPH, GTX 1080
 
@@ -118,6 +121,126 @@ def conservation(device: torch.device, steps: int, n: int) -> None:
         sys.stdout.flush()
 
 
+def paper(device: torch.device, warmup: int, steps: int) -> None:
+    """The paper's 3D dam break (Fig. 4 setting, ~203k particles): ours with IISPH and
+    DFSPH at dt 1 ms, and the previous work (Ren et al. 2014, WCSPH, dt 0.2 ms) measured
+    in the same run as the peer, next to the paper's 6.7 s per frame on a GTX 1080."""
+    def sc(**kw):
+        return scenes.dam_break(dim=3, spacing=0.01, container=(1.6, 0.67, 0.6),
+                                column=(0.56, 0.6, 0.6), Cm=0.005, Dm=0.001, **kw)
+
+    runs = [("ours, IISPH, dt 1 ms", sc(dt=1e-3, solver="iisph")),
+            ("ours, DFSPH, dt 1 ms", sc(dt=1e-3, solver="dfsph")),
+            ("Ren et al. 2014, WCSPH, dt 0.2 ms", sc(dt=2e-4, solver="wcsph", mixture="ren2014"))]
+    print(f"\npaper dam break (3D, spacing 0.01 m) on {device_name(device)}")
+    print("| method | " + HEADER[2:])
+    print("|---" * 13 + "|")
+    res = {}
+    for label, scene in runs:
+        # 0.3 s of collapse first (dt 1 ms), then 300 timed steps through the surge
+        r = measure(scene, device, max(warmup, 300), max(steps, 300))
+        res[label] = r
+        print(f"| {label} " + row(r))
+        sys.stdout.flush()
+    for label, r in res.items():
+        print(f"{label}: {r['N']:,} particles, {r['s_per_frame']:.3f} s per 30 Hz frame; "
+              f"paper (IISPH, GTX 1080) {PAPER_SECONDS_PER_FRAME} s: "
+              f"{PAPER_SECONDS_PER_FRAME / r['s_per_frame']:.1f}x faster "
+              f"(simulated {r['sim_time']:.2f} s)")
+
+
+def _timed(device: torch.device, fn, repeat: int) -> tuple[float, float]:
+    """Seconds per call of ``fn`` (after one untimed call) and the peak memory [bytes]
+    above the memory in use before it (CUDA; NaN on CPU)."""
+    fn()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    _sync(device)
+    wall = (time.perf_counter() - t0) / repeat
+    peak = float("nan")
+    if device.type == "cuda":
+        peak = float(torch.cuda.max_memory_allocated(device) - base)
+    return wall, peak
+
+
+def grad_overhead(device: torch.device, sizes: list[int], n_steps: int) -> None:
+    """What autograd costs per step on 2D two-phase dam breaks (settled for 20 steps
+    first). Rows: the forward under ``torch.no_grad()`` (the peer); the forward in grad
+    mode with nothing requiring grad (must record nothing: same speed); a recording
+    forward; and forward + backward of an ``n_steps`` rollout's loss with respect to the
+    state and the Simulator's parameters, for ``pressure_gradient="unrolled"`` and
+    ``"recompute"`` and with per-step checkpointing. Memory: peak above the start."""
+    print(f"\nautograd overhead: 2D two-phase dam break, {n_steps}-step rollouts, "
+          f"float32, {device_name(device)}")
+    print("| N fluid | mode | ms/step | x no-grad | peak MB per step | bytes/particle/step |")
+    print("|---|---|---|---|---|---|")
+    for n in sizes:
+        _grad_case(device, n, n_steps)
+
+
+def _grad_case(device: torch.device, n: int, n_steps: int) -> None:
+    scene = dam_break_for(2, n)
+    sim = Simulator(scene).to(device)
+    s0 = scene.initial_state(device=device)
+    with torch.no_grad():
+        for _ in range(20):
+            s0 = step(s0)
+    N = scene.particle_count
+
+    def fwd_nograd():
+        with torch.no_grad():
+            sim(s0, steps=n_steps)
+
+    def fwd_plain():
+        sim_plain(s0, n_steps)
+
+    def leaf(s):
+        return State(x=s.x.detach().clone().requires_grad_(), v=s.v.detach().clone()
+                     .requires_grad_(), alpha=s.alpha, accel=s.accel, t=s.t,
+                     scene=s.scene, active_count=s.active_count, _trusted=True)
+
+    def fwd_record():
+        out = sim(leaf(s0), steps=n_steps)
+        del out
+
+    def fwd_bwd(pg, ck):
+        def f():
+            s = leaf(s0)
+            out = sim(s, steps=n_steps, checkpoint=ck, pressure_gradient=pg)
+            loss = out.x[:N].square().sum() + out.v[:N].square().sum()
+            loss.backward()
+            sim.zero_grad(set_to_none=True)
+        return f
+
+    modes = [("no_grad forward (peer)", fwd_nograd),
+             ("grad mode, nothing requires grad", fwd_plain),
+             ("recording forward", fwd_record),
+             ("forward + backward, unrolled", fwd_bwd("unrolled", False)),
+             ("forward + backward, recompute", fwd_bwd("recompute", False)),
+             ("forward + backward, checkpointed", fwd_bwd("unrolled", True))]
+    base = None
+    for label, fn in modes:
+        wall, peak = _timed(device, fn, 3)
+        per = wall / n_steps
+        base = base or per
+        mb = peak / n_steps / 2**20
+        print(f"| {N:,} | {label} | {per * 1e3:.2f} | {per / base:.2f} | {mb:.1f} "
+              f"| {peak / n_steps / N:.0f} |")
+        sys.stdout.flush()
+
+
+def sim_plain(s: State, n: int) -> State:
+    """``n`` steps with the module-level :func:`step` (no parameters requiring grad)."""
+    for _ in range(n):
+        s = step(s)
+    return s
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="torchmix bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -132,6 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--conservation", type=int, default=0, metavar="STEPS",
                    help="also run a long 2D dam break of STEPS steps and print drift")
     p.add_argument("--conservation-n", type=int, default=20000)
+    p.add_argument("--grad", action="store_true",
+                   help="also measure the autograd overhead (2D dam breaks)")
+    p.add_argument("--grad-sizes", type=int, nargs="+", default=None,
+                   help="fluid particle counts for --grad (default: CPU 500 2k, CUDA 10k 100k)")
+    p.add_argument("--grad-steps", type=int, default=10,
+                   help="rollout length for the --grad backward figures")
     a = p.parse_args(argv)
     device = torch.device(a.device)
     sizes = a.sizes or ([1000, 5000, 20000] if device.type == "cpu"
@@ -145,16 +274,12 @@ def main(argv: list[str] | None = None) -> int:
             print(row(r))
             sys.stdout.flush()
     if a.paper:
-        sc = scenes.dam_break(dim=3, spacing=0.01, container=(1.6, 0.67, 0.6),
-                              column=(0.56, 0.6, 0.6), dt=1e-3, Cm=0.005, Dm=0.001)
-        r = measure(sc, device, max(a.warmup, 100), max(a.steps, 100))
-        print(row(r))
-        print(f"\npaper dam break: {r['N']:,} particles, dt 1 ms: {r['s_per_frame']:.3f} s per "
-              f"30 Hz frame on {device_name(device)} vs {PAPER_SECONDS_PER_FRAME} s on a GTX 1080 "
-              f"(paper, IISPH): {PAPER_SECONDS_PER_FRAME / r['s_per_frame']:.1f}x faster "
-              f"(simulated {r['sim_time']:.2f} s)")
+        paper(device, a.warmup, a.steps)
     if a.conservation:
         conservation(device, a.conservation, a.conservation_n)
+    if a.grad:
+        grad_overhead(device, a.grad_sizes or ([500, 2000] if device.type == "cpu"
+                                               else [10_000, 100_000]), a.grad_steps)
     return 0
 
 
