@@ -130,7 +130,9 @@ def prepare_output(out: Path, recipe: Recipe, overwrite: bool = False) -> None:
             _clear(out)
     if not rp.exists():
         doc = {"fingerprint": recipe.fingerprint, "source": recipe.source,
-               "recipe": recipe.to_dict()}
+               "recipe": recipe.to_dict(),
+               # JSON keys are sorted; the draws depend on the families' order
+               "family_order": list(recipe.families)}
         tio.atomic_write_text(rp, tio.format.dumps(doc) + "\n")
     (out / LOG_DIR).mkdir(exist_ok=True)
 

@@ -4,8 +4,10 @@ For each test trajectory (all from the same start frame ``history``, for ``--ste
 frames):
 
 * ``gns``: the checkpoint's autoregressive rollout (graph building included);
-* ``torchmix``: the trajectory's scene rebuilt from its stored attributes and first
-  frame (:func:`models.physics.scene_from_trajectory`), simulated from frame 0 with
+* ``torchmix``: the trajectory's own scene, drawn again by the generator from the
+  dataset's recipe and the trajectory's seed (:func:`models.physics.scene_from_recipe`;
+  moving bodies included, emitter scenes left out), else rebuilt from its stored
+  attributes (:func:`models.physics.scene_from_trajectory`), simulated from frame 0 with
   ``write_every`` solver steps per frame; frames ``1..history`` are run untimed (they
   include the solver's allocation and Warp's kernel loading), the benchmark frames are
   timed. On the CPU the rebuilt run reproduces the stored ground truth (bitwise in our
@@ -186,14 +188,16 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
            "fluid_particles": particles, "torch_threads": torch.get_num_threads(),
            "methods": results}
     tio.atomic_write_text(out / "bench.json", json.dumps(doc, indent=1) + "\n")
-    cols = ["ms_per_frame", "s_per_simulated_s", "speedup_vs_torchmix", "mse_1", "mse_20",
-            "mse_full", "volume_drift_max", "density_error_mean", "ke_error_mean"]
+    cols = ["trajectories", "ms_per_frame", "s_per_simulated_s", "speedup_vs_torchmix",
+            "mse_1", "mse_20", "mse_full", "volume_drift_max", "density_error_mean", "ke_error_mean"]
     md = (f"# Learned vs physical\n\nDevice: {dev_name} (`{device}`). {n} `{args.split}` "
           f"scenes of `{args.data}` ({min(particles)}-{max(particles)} fluid particles), "
           f"rollouts from frame {start}, frame dt {frame_dt:g} s. Checkpoint `{args.ckpt}` "
           f"(phase head `{doc['phase_head']}`).\nMSE in m^2; drift relative; density error = "
           "mean max(rho/rho0 - 1, 0). The `torchmix` row re-runs the generator's solver on "
-          "the rebuilt scene (its error measures reproducibility).\n\n"
+          "the generator's own scene, drawn again from the recipe (its error measures "
+          "reproducibility; emitter scenes are left out of the torchmix rows: `trajectories` "
+          "says how many scenes each row covers).\n\n"
           + markdown_table(rows, cols))
     tio.atomic_write_text(out / "bench.md", md)
     _plot(results, out / "speed_accuracy.png", dev_name)

@@ -51,7 +51,9 @@ class TrajectoryContext:
         sample: the collated trajectory (on ``device``).
         attrs: its attributes.
         K: its phase count; ``V0`` rest volume [m^D]; ``h`` support radius [m].
-        scene: the rebuilt :class:`torchmix.Scene` or None.
+        scene: the trajectory's :class:`torchmix.Scene` or None: drawn again from the
+            dataset's recipe when it can be (exact, moving bodies included; not for
+            emitter scenes), else rebuilt from the attributes (closed-box families).
         boundary_x / boundary_volume: walls used for the density [Nb, D] / [Nb].
     """
 
@@ -69,11 +71,15 @@ class TrajectoryContext:
         pos = self.sample["position"][self.fluid]
         alpha = self.sample["volume_fraction"][self.fluid][..., : self.K]
         self.scene = None
-        try:
-            self.scene = physics.scene_from_trajectory(
-                a, pos[:, 0].cpu().numpy(), alpha[:, 0].cpu().numpy())
-        except (ValueError, KeyError, TypeError):
-            self.scene = None
+        exact = physics.scene_from_recipe(ds.store.root, a)
+        if exact is not None and not exact.emitters and exact.particle_count == len(pos):
+            self.scene = exact  # the generator's own scene (bodies included)
+        else:
+            try:
+                self.scene = physics.scene_from_trajectory(
+                    a, pos[:, 0].cpu().numpy(), alpha[:, 0].cpu().numpy())
+            except (ValueError, KeyError, TypeError):
+                self.scene = None
         if self.scene is not None:
             self.boundary_x = torch.as_tensor(self.scene.boundary.x, dtype=pos.dtype,
                                               device=device)

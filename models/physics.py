@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,7 @@ from torchmix.neighbors import radius_graph
 from torchmix.scene import cubic_spline_sigma
 
 __all__ = ["cubic_spline", "density_ratio", "compression_error", "kinetic_energy",
-           "scene_from_trajectory", "initial_state", "BOX_FAMILIES"]
+           "scene_from_trajectory", "scene_from_recipe", "initial_state", "BOX_FAMILIES"]
 
 BOX_FAMILIES = ("dam_break", "drop_pool", "rayleigh_taylor", "unmixing")
 """Families whose scene is a closed box ``[0, container]`` with 2 wall layers."""
@@ -142,6 +143,34 @@ def scene_from_trajectory(attrs: dict, x0: np.ndarray, alpha0: np.ndarray) -> tm
         support_factor=sf, name=str(family),
     )
     return scene
+
+
+def scene_from_recipe(data_dir: str | Path, attrs: dict) -> tm.Scene | None:
+    """The exact :class:`torchmix.Scene` of a stored trajectory, drawn again by the
+    generator from the dataset's ``recipe.json`` and the trajectory's ``seed`` attribute
+    (moving bodies, schedules and emitters included). None when the dataset has no
+    recipe (not made by ``datagen``), predates the stored family order, or ``datagen``
+    is not importable. ``datagen`` is imported here only, lazily."""
+    rp = Path(data_dir) / "recipe.json"
+    if "seed" not in attrs or not rp.is_file():
+        return None
+    doc = json.loads(rp.read_text())
+    order = doc.get("family_order")
+    if not order:
+        return None
+    try:
+        from datagen.families import draw
+        from datagen.recipe import check_recipe
+    except ImportError:
+        return None
+    raw = dict(doc["recipe"])
+    raw["families"] = {name: raw["families"][name] for name in order}
+    recipe = check_recipe(raw)
+    if recipe.fingerprint != doc.get("fingerprint"):
+        return None  # another torchmix/datagen version: the draw may differ
+    sample = draw(int(attrs["seed"]), recipe.simulation, recipe.families,
+                  recipe.output["wall_layers"])
+    return sample.scene
 
 
 def initial_state(scene: tm.Scene, v0: np.ndarray | None, device: Any = "cpu") -> tm.State:
