@@ -189,7 +189,8 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
            "methods": results}
     tio.atomic_write_text(out / "bench.json", json.dumps(doc, indent=1) + "\n")
     cols = ["trajectories", "ms_per_frame", "s_per_simulated_s", "speedup_vs_torchmix",
-            "mse_1", "mse_20", "mse_full", "volume_drift_max", "density_error_mean", "ke_error_mean"]
+            "mse_1", "mse_20", "mse_full", "volume_drift_max", "density_error_mean",
+            "ke_error_mean"]
     md = (f"# Learned vs physical\n\nDevice: {dev_name} (`{device}`). {n} `{args.split}` "
           f"scenes of `{args.data}` ({min(particles)}-{max(particles)} fluid particles), "
           f"rollouts from frame {start}, frame dt {frame_dt:g} s. Checkpoint `{args.ckpt}` "
