@@ -18,6 +18,28 @@ Encode-process-decode in pure PyTorch:
     ``sum_i dalpha_ik = 0`` for every phase k exactly (for any edge set) and
     ``sum_k dalpha_ik = 0`` for every particle i.
 
+    Positivity limiter (:func:`limit_fluxes`): when ``forward`` is given the current
+    fractions ``alpha`` (and ``dalpha_scale``, the un-normalisation factor
+    ``Case.dalpha_std``), the edge fluxes are limited so that no particle gives away
+    more of a phase than it has ("outflow scaling", the positivity half of Zalesak's
+    flux-corrected transport). Each phase-balanced edge flux is split into pairwise
+    exchanges "phase k for phase l"; an exchange is scaled by
+    ``min(r_(src, k), r_(dst, l))`` (the two particles that lose something in it),
+    ``r_nk = min(1, alpha_nk / Q_nk)`` with ``Q_nk`` the total outflow of phase k
+    from n. Every exchange stays phase-balanced, so ``sum_k alpha_ik`` stays 1; with
+    every fraction >= 0 that also bounds each fraction by 1. The limited flux is
+    still added to i and subtracted from j, so per-phase volume stays conserved
+    exactly. (One factor per edge would be simpler, but with three or more phases a
+    stray flux of a phase absent at both ends would freeze the whole edge: in pure
+    regions nearly every edge.) The limiter is the identity (bitwise) wherever each
+    particle's outflow of each phase fits within its fraction. It is part of the
+    forward pass and differentiable (``clamp``/``minimum``/``where``), so training
+    and rollouts can see the same limited prediction: :func:`models.rollout.rollout`
+    passes ``alpha``; a training loss enables it by passing ``alpha=alpha,
+    dalpha_scale=case.dalpha_std`` to the model (without ``alpha`` the raw fluxes are
+    returned, as before). The conserved "volume" is ``sum_i alpha_ik`` (equal
+    particle volumes, as everywhere in this head).
+
 Edges follow :func:`torchmix.neighbors.radius_graph`: ``edge_index[0]`` = source j,
 ``edge_index[1]`` = target i, messages flow j -> i.
 
@@ -32,7 +54,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-__all__ = ["GNS", "GNSConfig", "MLP", "PHASE_HEADS"]
+__all__ = ["GNS", "GNSConfig", "MLP", "PHASE_HEADS", "limit_fluxes"]
 
 PHASE_HEADS = ("node", "flux")
 
@@ -67,6 +89,52 @@ class GNSConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def limit_fluxes(flux: torch.Tensor, src: torch.Tensor, dst: torch.Tensor,
+                 alpha: torch.Tensor, scale: float | torch.Tensor = 1.0,
+                 eps: float = 1e-12) -> torch.Tensor:
+    """Limited edge fluxes [E, K] that keep every fraction non-negative.
+
+    Edge e carries ``scale * flux[e]`` [K] of fraction (``scale > 0``), added to
+    ``dst[e]`` and taken from ``src[e]``: a positive component leaves the source, a
+    negative one leaves the target. ``Q_nk`` is the total outflow of phase k from
+    particle n and ``r_nk = min(1, max(alpha_nk, 0) / Q_nk)``. A phase-balanced flux
+    (``sum_k flux_ek = 0``) is the sum of the exchanges ``w_kl = P_k N_l / S``
+    (``P``, ``N`` its positive and negative parts, ``S = sum_k P_k``): the target
+    gains k and loses l. Exchange (k, l) is scaled by ``min(r_(src, k), r_(dst, l))``.
+    Afterwards the outflow of phase k from n is at most ``r_nk Q_nk <= alpha_nk`` and
+    inflows stay inflows, so ``alpha + dalpha >= 0`` (a particle already below 0
+    loses nothing more; a component is scaled down, never reversed, and is exactly 0
+    where the losing end has nothing); each exchange is phase-balanced, so the sum
+    over phases of a balanced flux stays 0 (to rounding), and the limited flux is
+    still added to the target and taken from the source, so per-phase volume is
+    conserved. Edges where no exchange is cut keep ``flux`` bitwise, so the limiter
+    is the identity where every particle's outflow of each phase fits within its
+    fraction.
+
+    Args:
+        flux: [E, K] phase-balanced edge fluxes (``scale * flux`` in fraction units).
+        src, dst: [E] int64 source j and target i of each edge.
+        alpha: [N, K] current volume fractions.
+        scale: positive un-normalisation factor of ``flux`` (``Case.dalpha_std``).
+        eps: floor of ``Q`` in the division (keeps gradients finite; it does not
+            loosen the bound, ``alpha / max(Q, eps) * Q <= alpha``).
+
+    Differentiable, works for several graphs concatenated (edges never cross graphs)
+    and on any device; memory ``E * K * K``.
+    """
+    P, N = flux.clamp(min=0), (-flux).clamp(min=0)
+    Q = torch.zeros_like(alpha, dtype=flux.dtype)
+    Q.index_add_(0, src, P * scale).index_add_(0, dst, N * scale)  # outflow per phase
+    r = (alpha.to(flux.dtype).clamp(min=0) / Q.clamp(min=eps)).clamp(max=1.0)
+    S = P.sum(-1, keepdim=True)
+    w = P[:, :, None] * (N / torch.where(S > 0, S, torch.ones_like(S)))[:, None, :]
+    keep = torch.minimum(r[src][:, :, None], r[dst][:, None, :])  # [E, K (gain), K (loss)]
+    wk = w * keep
+    lim = wk.sum(2) - wk.sum(1)  # one of the two is exactly 0 per phase: signs kept
+    free = ((keep == 1) | (w == 0)).flatten(1).all(-1, keepdim=True)
+    return torch.where(free, flux, lim)  # bitwise identity where nothing is cut
 
 
 class MLP(nn.Sequential):
@@ -113,11 +181,17 @@ class GNS(nn.Module):
         edge_index: [2, E] int64, row 0 source j, row 1 target i.
         edge_x: edge features [E, edge_in] (of edge j -> i).
         phase_mask: [N, K] 1 for the phases present in the particle's scene, else 0.
+        alpha: optional [N, K] current volume fractions; with the ``"flux"`` head the
+            positivity limiter (:func:`limit_fluxes`) is applied to the edge fluxes
+            (ignored by the ``"node"`` head, which the rollout clamps instead).
+        dalpha_scale: the factor turning the normalised ``dalpha`` into a fraction
+            change (``Case.dalpha_std``), used by the limiter.
 
     Returns:
         ``acc`` [N, D] normalised acceleration; ``dalpha`` [N, K] normalised change of
         volume fractions (zero on masked phases; the ``"flux"`` head also conserves
-        ``sum_i dalpha_ik = 0`` and ``sum_k dalpha_ik = 0``).
+        ``sum_i dalpha_ik = 0`` and ``sum_k dalpha_ik = 0``, and with ``alpha`` keeps
+        ``alpha + dalpha * dalpha_scale`` in [0, 1]).
     """
 
     def __init__(self, config: GNSConfig) -> None:
@@ -139,7 +213,8 @@ class GNS(nn.Module):
             self.flux_decoder = MLP(3 * L, L, c.phases, n, layer_norm=False)
 
     def forward(self, node_x: torch.Tensor, particle_type: torch.Tensor,
-                edge_index: torch.Tensor, edge_x: torch.Tensor, phase_mask: torch.Tensor
+                edge_index: torch.Tensor, edge_x: torch.Tensor, phase_mask: torch.Tensor,
+                alpha: torch.Tensor | None = None, dalpha_scale: float | torch.Tensor = 1.0
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         src, dst = edge_index[0], edge_index[1]
         h = self.node_encoder(torch.cat([node_x, self.type_embedding(particle_type)], -1))
@@ -149,17 +224,21 @@ class GNS(nn.Module):
         acc = self.acc_decoder(h)
         if self.config.phase_head == "node":
             return acc, self.alpha_decoder(h) * phase_mask
-        return acc, self._fluxes(h, e, src, dst, phase_mask)
+        return acc, self._fluxes(h, e, src, dst, phase_mask, alpha, dalpha_scale)
 
     def _fluxes(self, h: torch.Tensor, e: torch.Tensor, src: torch.Tensor, dst: torch.Tensor,
-                phase_mask: torch.Tensor) -> torch.Tensor:
-        """Conservative dalpha [N, K] from antisymmetric, phase-balanced edge fluxes."""
+                phase_mask: torch.Tensor, alpha: torch.Tensor | None = None,
+                scale: float | torch.Tensor = 1.0) -> torch.Tensor:
+        """Conservative dalpha [N, K] from antisymmetric, phase-balanced edge fluxes
+        (limited to keep ``alpha`` in [0, 1] when ``alpha`` is given)."""
         hi, hj = h[dst], h[src]
         f = 0.5 * (self.flux_decoder(torch.cat([hi, hj, e], -1))
                    - self.flux_decoder(torch.cat([hj, hi, e], -1)))  # [E, K], odd in (i, j)
         m = phase_mask[dst] * phase_mask[src]  # phases present at both ends
         f = f * m
         f = f - m * (f.sum(-1, keepdim=True) / m.sum(-1, keepdim=True).clamp(min=1.0))
+        if alpha is not None:
+            f = limit_fluxes(f, src, dst, alpha, scale)
         out = torch.zeros(h.shape[0], f.shape[1], dtype=f.dtype, device=f.device)
         out.index_add_(0, dst, f)
         out.index_add_(0, src, -f)

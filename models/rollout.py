@@ -40,6 +40,8 @@ def rollout(model: torch.nn.Module, case: Case, batch: Mapping[str, torch.Tensor
     Returns:
         ``position`` [N, steps, D] m and ``volume_fraction`` [N, steps, K] of frames
         ``start + 1 .. start + steps``; non-fluid particles follow the ground truth.
+        With the ``"flux"`` head the network's positivity limiter is on (fractions
+        stay in [0, 1] and per-phase volume is conserved).
     """
     net = _unwrap(model)
     conservative = net.config.phase_head == "flux"
@@ -56,7 +58,8 @@ def rollout(model: torch.nn.Module, case: Case, batch: Mapping[str, torch.Tensor
     xs, als = [], []
     for k in range(steps):
         feats = case.features(hist, alpha, batch)
-        acc, dal = net(**feats)
+        # the flux head limits its fluxes given the current fractions (stay in [0, 1])
+        acc, dal = net(**feats, alpha=alpha, dalpha_scale=case.dalpha_std)
         nxt = case.integrate(hist, acc)
         nxt = torch.where(fluid, nxt, pos_all[:, s0 + k + 1])
         alpha = case.update_alpha(alpha, dal, feats["phase_mask"], conservative)

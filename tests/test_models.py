@@ -196,3 +196,107 @@ def test_cli_help_and_no_datagen_import():
     assert r.returncode == 0
     for opt in ("--data", "--resume", "--phase-head", "--noise-std", "--lr-decay-steps"):
         assert opt in r.stdout
+
+
+def _flux_problem(dtype, seed=0, big=20.0):
+    """Two concatenated graphs (3 and 2 present phases of K = 3), fractions on the
+    simplex with exact zeros, and phase-balanced antisymmetric-in-use edge fluxes."""
+    g = torch.Generator().manual_seed(seed)
+    sizes, K = (30, 20), 3
+    gidx = torch.cat([torch.full((n,), b) for b, n in enumerate(sizes)])
+    mask = torch.ones(len(gidx), K, dtype=dtype)
+    mask[gidx == 1, 2] = 0
+    alpha = torch.rand(len(gidx), K, generator=g, dtype=dtype) ** 3
+    alpha[torch.rand(len(gidx), K, generator=g) < 0.3] = 0.0  # pure and missing phases
+    alpha[:, 0] += 1e-3
+    alpha = alpha * mask
+    alpha = alpha / alpha.sum(-1, keepdim=True)
+    edges, off = [], 0
+    for n in sizes:  # random pairs inside each graph, both directions, some duplicates
+        e = torch.randint(0, n, (2, 6 * n), generator=g) + off
+        edges += [e, e.flip(0)]
+        off += n
+    src, dst = torch.cat(edges, 1)
+    m = mask[src] * mask[dst]
+    f = big * torch.randn(len(src), K, generator=g, dtype=dtype) * m
+    f = f - m * f.sum(-1, keepdim=True) / m.sum(-1, keepdim=True)
+    return alpha, mask, src, dst, f
+
+
+def _apply(alpha, src, dst, f, scale):
+    d = torch.zeros_like(alpha).index_add_(0, dst, f).index_add_(0, src, -f)
+    return alpha + d * scale
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_flux_limiter_keeps_fractions_bounded_and_conserved(dtype):
+    from models.gns import limit_fluxes
+
+    alpha, mask, src, dst, f = _flux_problem(dtype)
+    scale = 0.05
+    raw = _apply(alpha, src, dst, f, scale)
+    assert raw.min() < -1.0 and raw.max() > 2.0  # unlimited, the fluxes blow the bounds
+    f = f.clone().requires_grad_(True)
+    lim = limit_fluxes(f, src, dst, alpha, scale)
+    assert lim.shape == f.shape and (lim * f >= 0).all()  # scaled down, never reversed
+    assert ((lim - f).abs() > 1e-3).any() and (lim.abs() > 1e-3).any()
+    new = _apply(alpha, src, dst, lim, scale)
+    tol = 1e-6 if dtype == torch.float32 else 1e-12
+    assert new.min() >= -tol and new.max() <= 1 + tol, (float(new.min()), float(new.max()))
+    assert ((new - alpha).abs() > 1e-3).any()  # not everything was frozen
+    assert ((new * (1 - mask)).abs() == 0).all()  # absent phases stay empty
+    assert (new.sum(-1) - 1).abs().max() < 10 * tol
+    vol0, vol = alpha.double().sum(0), new.double().sum(0)
+    assert (vol - vol0).abs().max() < (2e-5 if dtype == torch.float32 else 1e-12)
+    new.square().sum().backward()  # differentiable, finite gradients through theta
+    assert torch.isfinite(f.grad).all() and f.grad.abs().sum() > 0
+
+
+def test_flux_limiter_is_identity_when_outflow_fits():
+    from models.gns import limit_fluxes
+
+    alpha, mask, src, dst, f = _flux_problem(torch.float32, seed=1, big=1.0)
+    scale = 1.0
+    alpha = (alpha + 0.05 * mask) / (1 + 0.05 * mask.sum(-1, keepdim=True))  # no zeros
+    out = torch.zeros_like(alpha)
+    out.index_add_(0, src, (f * scale).clamp(min=0)).index_add_(0, dst, (-f * scale).clamp(min=0))
+    scale = float(0.9 * (alpha / out.clamp(min=1e-30))[out > 0].min())  # outflow < alpha
+    assert torch.equal(limit_fluxes(f, src, dst, alpha, scale), f)
+    assert _apply(alpha, src, dst, f, scale).min() >= 0
+
+
+def test_flux_head_limiter_in_forward(tiny_data):
+    """GNS(flux).forward(alpha=...) equals the raw head when the fluxes are small, and
+    a rollout with huge fluxes keeps fractions in [0, 1] and phase volume conserved."""
+    from models.case import Case, dalpha_std_from_split
+
+    case = Case.from_metadata(tio.load_metadata(tiny_data), dalpha_std_from_split(tiny_data))
+    torch.manual_seed(0)
+    net = GNS(GNSConfig(node_in=case.node_in, edge_in=case.edge_in, dim=case.dim,
+                        phases=case.phases, latent=16, message_passing_steps=2,
+                        phase_head="flux")).eval()
+    ds = tio.TrajectoryDataset(tiny_data, "test")
+    b = tio.collate_particles([ds[0], ds[0]])  # two graphs concatenated
+    alpha = b["volume_fraction"][:, case.history]
+    feats = case.features(b["position"][:, : case.history + 1], alpha, b)
+    m = feats["phase_mask"]
+    mixed = (alpha + 0.1 * m) / (1 + 0.1 * m.sum(-1, keepdim=True))  # no empty phase
+    with torch.no_grad():
+        _, raw = net(**feats)
+        _, lim = net(**feats, alpha=mixed, dalpha_scale=1e-6)  # small steps: identity
+        assert torch.equal(raw, lim) and raw.abs().max() > 0
+        net.flux_decoder[-1].weight.mul_(1e4)
+        _, raw = net(**feats)
+        _, lim = net(**feats, alpha=alpha, dalpha_scale=case.dalpha_std)
+    fluid = b["particle_type"] == 0
+    unlimited = case.update_alpha(alpha, raw, feats["phase_mask"], True)[fluid]
+    assert unlimited.min() < -1e-3  # the raw head would leave [0, 1] ...
+    out = rollout(net, case, b, steps=4)  # ... the limited rollout does not
+    a0 = alpha[fluid].double()
+    a = out["volume_fraction"][fluid].double()
+    assert a.min() >= -1e-6 and a.max() <= 1 + 1e-6, (float(a.min()), float(a.max()))
+    assert (a - a0[:, None]).abs().amax() > 1e-3
+    vol0, vol = a0.sum(0), a.sum(0)
+    used = vol0 > 0
+    assert ((vol[:, used] - vol0[used]).abs() / vol0[used]).max() < 1e-5
+    assert (a.sum(-1) - 1).abs().max() < 1e-5
