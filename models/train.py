@@ -162,7 +162,7 @@ def loss_terms(model: torch.nn.Module, case: Case, batch: dict[str, torch.Tensor
         pos = pos + noise
         target = target + noise[:, -1]  # GNS: the target velocity absorbs the noise
     feats = case.features(pos, alpha, batch)
-    acc, dal = model(**feats)
+    acc, dal = model(**feats, alpha=alpha, dalpha_scale=case.dalpha_std)  # flux limiter
     acc_t, dal_t = case.targets(pos, target, alpha, target_alpha)
     fluid = batch["particle_type"] == FLUID
     loss_acc = ((acc - acc_t) ** 2)[fluid].mean()
