@@ -171,6 +171,13 @@ class Scene:
         max_neighbors: capacity of the per-particle fluid neighbour list.
         max_boundary_neighbors: capacity of the per-particle boundary neighbour list.
         name: a label.
+        warm_start: DFSPH: start each density solve from half the stiffness the
+            previous step accumulated, where the fluid is compressed (Bender &
+            Koschier's warm start), carried by the state (:attr:`State.kappa`, so a
+            step stays a function of its input state). Solves stop at the same
+            tolerances in about half the iterations. Off by default (results then
+            differ from the cold solver's within the tolerances); ignored by the other
+            solvers. The divergence solve always starts cold (it runs 1 iteration).
     """
 
     dim: int
@@ -202,6 +209,7 @@ class Scene:
     max_neighbors: int | None = None
     max_boundary_neighbors: int | None = None
     name: str = "scene"
+    warm_start: bool = False
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
     _auto_capacity: bool = field(default=True, repr=False)
 
@@ -226,6 +234,7 @@ class Scene:
             if not math.isfinite(val) or val < 0:
                 raise SceneError(f"{name} must be a non-negative number, got {val!r}")
             set_(self, name, val)
+        set_(self, "warm_start", bool(self.warm_start))
         if self.solver not in SOLVERS:
             raise SceneError(
                 f"solver={self.solver!r} is not known; choose one of {', '.join(SOLVERS)}"

@@ -8,7 +8,8 @@ One step (DFSPH, divergence-free mixture model), all on the device of the state:
    one neighbour search serves the whole step)
 4. non-pressure accelerations: gravity, viscosity (Eq. 13), div tau_Dm (Eq. 12) and
    M_m (Eq. 9) from the acceleration of the previous step
-5. density solve on the predicted velocity (gamma on the pressure acceleration)
+5. density solve on the predicted velocity (gamma on the pressure acceleration),
+   warm-started from ``State.kappa`` when ``Scene.warm_start`` is on
 6. advect: x(t+dt) = x(t) + dt v(t+dt)
 7. phase step (Algorithm 2): a = (v(t+dt) - v(t)) / dt, drift velocities (Eq. 7),
    pairwise fluxes (Eq. 15) with the negative-fraction guard, clamp and renormalise
@@ -82,6 +83,13 @@ class Params:
     def tensors(self) -> tuple[torch.Tensor, ...]:
         return (self.densities, self.Cm, self.Dm, self.viscosity, self.gravity)
 
+
+WARM_START_SCALE = 0.5
+"""Fraction of the previous step's stiffness a warm-started DFSPH density solve starts
+from, where the fluid is compressed (as in SPlisHSPlasH's DFSPH). The Jacobi iterations
+only add pressure, so an overshoot is never taken back: the full value (1.0) left the
+fluid expanded and needed more divergence iterations in a 2D dam break, 0.5 halved the
+density iterations at the accuracy of the cold solve."""
 
 PRESSURE_GRADIENTS = ("unrolled", "recompute")
 """How a pressure solve is differentiated (see :meth:`Solver.step`)."""
@@ -157,7 +165,8 @@ class Solver:
             t[name] = buf(N, 3)
         t["alpha"] = buf(N, K)
         t["alpha_new"] = buf(N, K)
-        for name in ("rho0", "gamma", "rho_hat", "factor", "kappa", "kappa2", "rho_adv"):
+        for name in ("rho0", "gamma", "rho_hat", "factor", "kappa", "kappa2", "rho_adv",
+                     "kappa_sum"):
             t[name] = buf(N)
         t["tau"] = buf(N, 3, 3)
         t["grad_alpha"] = buf(N, K, 3)
@@ -296,34 +305,65 @@ class Solver:
         return nbr, count, bnbr, bcount
 
     def _pressure_solve(self, c: _Step, v: torch.Tensor, out_name: str, divergence: bool,
-                        g: dict) -> tuple[torch.Tensor, int, float]:
-        """DFSPH Jacobi iterations from velocity ``v``; returns (v, iterations, error).
+                        g: dict, warm: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, int, float, torch.Tensor | None]:
+        """DFSPH Jacobi iterations from velocity ``v``; returns (v, iterations, error,
+        stiffness).
 
         Fast path: iterations update the buffer ``out_name`` in place. Recording: each
         iteration writes a new velocity tensor (``unrolled``), or the whole solve is a
         checkpoint recomputed in backward with the same iteration count (``recompute``).
+        With ``Scene.warm_start`` the density solve starts from ``warm`` [N] (the
+        previous step's stiffness, :attr:`State.kappa`, or None: cold) and returns the
+        stiffness it accumulated [N] (the buffer ``kappa_sum`` on the fast path, a new
+        tensor that carries the gradient when recording); else the stiffness is None.
         """
         key = "divergence" if divergence else "density"
         if not (c.grad and c.pressure_gradient == "recompute"):
-            return self._jacobi(c, v, out_name, divergence, g, key)
+            return self._jacobi(c, v, out_name, divergence, g, key, warm)
         names = ("x", "rho_hat", "factor", "rho0", "gamma", "xb", "vb")
 
-        def solve(v_in, *tensors):
+        def solve(v_in, warm_in, *tensors):
             inner = _Step(self, c.n, True, "unrolled", c.iterations)
-            return self._jacobi(inner, v_in, out_name, divergence,
-                                {**g, **dict(zip(names, tensors, strict=True))}, key)[0]
+            out = self._jacobi(inner, v_in, out_name, divergence,
+                               {**g, **dict(zip(names, tensors, strict=True))}, key, warm_in)
+            return out[0], out[3]
 
-        out = torch.utils.checkpoint.checkpoint(solve, v, *[g[k] for k in names],
-                                                use_reentrant=False)
-        return out, *c.iterations[key]
+        out, ksum = torch.utils.checkpoint.checkpoint(
+            solve, v, warm, *[g[k] for k in names], use_reentrant=False)
+        return out, *c.iterations[key], ksum
 
     def _jacobi(self, c: _Step, v: torch.Tensor, out_name: str, divergence: bool, g: dict,
-                key: str) -> tuple[torch.Tensor, int, float]:
+                key: str, warm: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, int, float, torch.Tensor | None]:
         sc, N = self.scene, c.n
         tol = sc.tol_divergence if divergence else sc.tol_density
         min_it = 1 if divergence else sc.min_iterations
         fixed = c.iterations.get(key)
         it, err = 0, 0.0
+        ksum = None  # the accumulated stiffness (warm start + every applied kappa)
+        # Only the density solve is warm-started: the divergence solve stops after its
+        # one required iteration almost always, and a warm start of it (tried) left
+        # stale pressure on splashing particles that blew up a 2D dam break.
+        if sc.warm_start and not divergence:
+            ksum = c.new("kappa_sum")
+            if not c.grad:
+                ksum.zero_()
+            if warm is not None:
+                # where the fluid is compressed now (a mask: no gradient), the previous
+                # stiffness, scaled; then one pressure update with it
+                with torch.no_grad():
+                    _, e0 = c.op(self.kp.kappa, [
+                        g["x"], v, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"],
+                        g["bcount"], g["vol_b"], g["rho_hat"], g["factor"], self.V0, self.h,
+                        self.sigma, sc.dt, 0,
+                    ], [c.new("kappa"), c.new("err")])
+                (ksum,) = c.op(self.kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
+                (v,) = c.op(self.kp.apply_pressure, [
+                    g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"],
+                    g["vol_b"], g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma,
+                    sc.dt, v,
+                ], [c.new(out_name)])
         while True:
             kappa, err_t = c.op(self.kp.kappa, [
                 g["x"], v, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"], g["bcount"],
@@ -346,9 +386,16 @@ class Solver:
                 g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"], g["vol_b"],
                 g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, sc.dt, v,
             ], [c.new(out_name)])
+            if ksum is not None:
+                if c.grad:  # out of place: the ops saved ksum; rows >= N are zero
+                    ksum = ksum + kappa
+                else:
+                    ksum[:N].add_(kappa[:N])
             it += 1
+        if ksum is not None and not c.grad:
+            ksum[N:].zero_()
         c.iterations[key] = (it, err)
-        return v, it, err
+        return v, it, err, ksum
 
     def _iisph_solve(self, c: _Step, v_star: torch.Tensor, g: dict
                      ) -> tuple[torch.Tensor, int, float]:
@@ -418,7 +465,8 @@ class Solver:
         h, sigma, V0, dt = self.h, self.sigma, self.V0, sc.dt
         p = self._params0 if params is None else params
         grad = torch.is_grad_enabled() and any(
-            u.requires_grad for u in (state.x, state.v, state.alpha, state.accel, *p.tensors())
+            u is not None and u.requires_grad
+            for u in (state.x, state.v, state.alpha, state.accel, state.kappa, *p.tensors())
         )
         c = _Step(self, N, grad, pressure_gradient, _iterations)
         nu = self._nu0 if p is self._params0 else p.viscosity * self._nu_scale
@@ -460,9 +508,9 @@ class Solver:
                 (g["factor"],) = c.op(self.kp.factor, geo + [rho0, gamma, V0, h, sigma],
                                       [c.new("factor")])
             # 3. divergence solve (DFSPH): v(t) made divergence free
-            v_div, it_div, err_div = v, 0, 0.0
+            v_div, it_div, err_div, kappa_out = v, 0, 0.0, None
             if solver == "dfsph":
-                v_div, it_div, err_div = self._pressure_solve(c, v, "v_div", True, g)
+                v_div, it_div, err_div, _ = self._pressure_solve(c, v, "v_div", True, g)
             # 4. non-pressure accelerations -> predicted velocity
             tau = t["tau"]
             if dfmm:
@@ -482,7 +530,8 @@ class Solver:
             ], [c.new("v_star")])
             # 5. pressure
             if solver == "dfsph":
-                v_new, it_den, err_den = self._pressure_solve(c, v_star, "v_star", False, g)
+                v_new, it_den, err_den, kappa_out = self._pressure_solve(
+                    c, v_star, "v_star", False, g, state.kappa if sc.warm_start else None)
             elif solver == "iisph":
                 v_new, it_den, err_den = self._iisph_solve(c, v_star, g)
             else:
@@ -512,6 +561,8 @@ class Solver:
                 v_new = self._pass_rows(c, v_new, v)
                 accel_new = self._pass_rows(c, accel_new, accel)
                 alpha_new = self._pass_rows(c, alpha_new, state.alpha)
+            if kappa_out is not None and not grad:  # rows >= N (emitted ones too) are 0
+                kappa_out = kappa_out.clone()
             n_out = N
             if sc.emitters:
                 n_out = self._emit(state, x_new, v_new, accel_new, alpha_new)
@@ -529,6 +580,7 @@ class Solver:
                     "divergence_error": err_div,
                 },
                 active_count=n_out,
+                kappa=kappa_out,
                 _trusted=True,
             )
         return out
@@ -592,21 +644,21 @@ def _checkpointed_step(solver: Solver, state: State, params: Params,
     iterations: dict = {}
     box: dict = {}
 
-    def run(x, v, alpha, accel, *ptensors):
+    def run(x, v, alpha, accel, kappa, *ptensors):
         s = State(x=x, v=v, alpha=alpha, accel=accel, t=state.t, scene=state.scene,
-                  active_count=state.active_count, _trusted=True)
+                  active_count=state.active_count, kappa=kappa, _trusted=True)
         out = solver.step(s, Params(*ptensors), pressure_gradient=pressure_gradient,
                           _iterations=iterations)
         box.setdefault("out", out)
-        return out.x, out.v, out.alpha, out.accel
+        return out.x, out.v, out.alpha, out.accel, out.kappa
 
-    x, v, alpha, accel = torch.utils.checkpoint.checkpoint(
-        run, state.x, state.v, state.alpha, state.accel, *params.tensors(),
+    x, v, alpha, accel, kappa = torch.utils.checkpoint.checkpoint(
+        run, state.x, state.v, state.alpha, state.accel, state.kappa, *params.tensors(),
         use_reentrant=False,
     )
     out = box["out"]
     return State(x=x, v=v, alpha=alpha, accel=accel, t=out.t, scene=out.scene, info=out.info,
-                 active_count=out.active_count, _trusted=True)
+                 active_count=out.active_count, kappa=kappa, _trusted=True)
 
 
 def rollout(state: State, steps: int, every: int = 1, *, checkpoint: bool = False,
@@ -626,8 +678,9 @@ def rollout(state: State, steps: int, every: int = 1, *, checkpoint: bool = Fals
     frames = []
     for i in range(steps):
         recording = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (state.x, state.v, state.alpha, state.accel,
-                                      *params.tensors()))
+            t is not None and t.requires_grad
+            for t in (state.x, state.v, state.alpha, state.accel, state.kappa,
+                      *params.tensors()))
         if checkpoint and recording:
             state = _checkpointed_step(solver, state, params, pressure_gradient)
         else:

@@ -40,6 +40,13 @@ class State:
             ``density_iterations``, ``divergence_iterations``, ``density_error``,
             ``divergence_error``); empty for initial states.
         active_count: number of active particles (rows ``[:active_count]``).
+        kappa: optional warm start of the DFSPH density solve [N]: the stiffness
+            (kappa = p / rho^2, see :mod:`torchmix.kernels.dfsph`) that the density solve
+            of the step that produced this state accumulated, zero in unused rows. Set
+            only when ``scene.warm_start`` is on (None otherwise and for initial
+            states); the next step starts its density solve from it. Recorded steps
+            return it with its autograd history, so rollout gradients include the warm
+            start.
     """
 
     x: torch.Tensor
@@ -50,6 +57,7 @@ class State:
     scene: Scene
     info: dict = field(default_factory=dict)
     active_count: int | None = None
+    kappa: torch.Tensor | None = None
     _trusted: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -86,7 +94,7 @@ class State:
         """A copy with some fields replaced; it is validated again when stepped."""
         fields = dict(
             x=self.x, v=self.v, alpha=self.alpha, accel=self.accel, t=self.t, scene=self.scene,
-            active_count=self.active_count,
+            active_count=self.active_count, kappa=self.kappa,
         )
         fields.update(changes)
         return State(**fields)
@@ -99,6 +107,7 @@ class State:
         return State(
             x=cv(self.x), v=cv(self.v), alpha=cv(self.alpha), accel=cv(self.accel),
             t=self.t.to(device=device), scene=self.scene, active_count=self.active_count,
+            kappa=None if self.kappa is None else cv(self.kappa),
         )
 
     def phase_volume(self) -> torch.Tensor:
@@ -148,6 +157,18 @@ class State:
             bad = (~torch.isfinite(t[:n])).sum().item()
             if bad:
                 raise StateError(f"{name} has {bad} NaN/inf entries; the state is not usable")
+        if self.kappa is not None:
+            k = self.kappa
+            if not isinstance(k, torch.Tensor):
+                raise StateError(f"kappa must be a torch.Tensor or None, got {type(k).__name__}")
+            if tuple(k.shape) != (N,) or k.dtype != ref.dtype or k.device != ref.device:
+                raise StateError(
+                    f"kappa must be a [{N}] {ref.dtype} tensor on {ref.device} (or None), "
+                    f"got {list(k.shape)} {k.dtype} on {k.device}"
+                )
+            if not bool(torch.isfinite(k[:n]).all()):
+                raise StateError("kappa has NaN/inf entries; pass kappa=None to start the "
+                                 "density solve cold")
         if not isinstance(self.t, torch.Tensor) or self.t.numel() != 1:
             raise StateError("t must be a 1-element tensor (simulated time in s)")
         if n == 0:

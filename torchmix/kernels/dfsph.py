@@ -233,8 +233,26 @@ def build(s):
         acc = pressure_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, rho0, kappa, V0, h, sigma)
         a_out[i] = -gamma[i] * acc
 
+    @wp.kernel
+    def warm_kappa(
+        kappa_prev: wp.array(dtype=s),
+        err: wp.array(dtype=s),
+        scale: s,
+        kappa_out: wp.array(dtype=s),
+    ):
+        """Warm start of the density solve: ``scale * kappa_prev_i`` where particle i is
+        compressed now (``err_i > 0``, the error of :func:`kappa` before the warm start),
+        else 0: no stale pressure where the fluid has expanded, since the Jacobi
+        iterations only add pressure and could not take it back."""
+        i = wp.tid()
+        k = s(0.0)
+        if err[i] > s(0.0):
+            k = scale * kappa_prev[i]
+        kappa_out[i] = k
+
     return SimpleNamespace(factor=factor, kappa=kappa, apply_pressure=apply_pressure,
-                           pressure_accel=pressure_accel, density_rate=density_rate)
+                           pressure_accel=pressure_accel, density_rate=density_rate,
+                           warm_kappa=warm_kappa)
 
 
 F32 = build(wp.float32)
