@@ -206,14 +206,15 @@ def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alp
     pad = [0.05 * (b - a) + 1e-6 for a, b in zip(lo, hi, strict=True)]
     bounds = ([a - p for a, p in zip(lo, pad, strict=True)],
               [b + p for b, p in zip(hi, pad, strict=True)])
-    images = []
+    radius = 0.5 * float(ctx.attrs["spacing"])  # the same discs left and right (a scattered
+    images = []                                   # prediction would otherwise get larger ones)
     for s in sorted({0, S // 2, S - 1}):
         gx = ctx.sample["position"][f][:, start + 1 + s].float().cpu()
         ga = ctx.sample["volume_fraction"][f][:, start + 1 + s, : ctx.K].float().cpu()
         px = pred_pos[f][:, s].float().cpu()
         pa = pred_alpha[f][:, s, : ctx.K].float().cpu().clamp(0.0, 1.0)
         for x, a in ((gx, ga), (px, pa)):
-            images.append(R.render(x, a, bounds=bounds, resolution=resolution,
+            images.append(R.render(x, a, bounds=bounds, resolution=resolution, radius=radius,
                                    boundary_x=walls if walls.numel() else None))
     sheet = R.contact_sheet(images, cols=2)
     return R.save_png(sheet, path)

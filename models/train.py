@@ -104,6 +104,8 @@ def _device(spec: str, local_rank: int, world: int) -> torch.device:
     dev = torch.device(spec)
     if dev.type == "cuda" and world > 1:
         dev = torch.device("cuda", local_rank)
+    elif dev.type == "cuda" and dev.index is None:  # set_device needs an index
+        dev = torch.device("cuda", torch.cuda.current_device())
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     return dev

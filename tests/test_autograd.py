@@ -241,19 +241,23 @@ def tiny_scene(solver="dfsph", mixture="dfmm", **kw):
     return tm.scenes.dam_break(dim=2, spacing=0.08, **{**opts, **kw})
 
 
-def tiny_state(scene, dtype=F64, seed=0):
+def tiny_state(scene, dtype=F64, seed=0, device="cpu"):
     """Two steps into the run, with mixed fractions (no fraction at the clamps 0 or 1),
     random velocities (no density rate exactly at the kink of max(rate, 0)) and
-    jittered positions."""
-    s = scene.initial_state(dtype=dtype)
+    jittered positions. All on ``device`` (the GPU host has no Warp CPU backend)."""
+    s = scene.initial_state(dtype=dtype, device=device)
     with torch.no_grad():
         s = tm.step(tm.step(s))
     g = torch.Generator().manual_seed(seed)
+
+    def on(t):
+        return t.to(dtype=dtype, device=device)
+
     a = 0.2 + 0.6 * torch.rand(s.alpha.shape[0], generator=g, dtype=F64)
-    alpha = torch.stack([a, 1 - a], 1).to(dtype)
-    v = s.v + 0.05 * torch.randn(s.v.shape, generator=g, dtype=F64).to(dtype)
+    alpha = on(torch.stack([a, 1 - a], 1))
+    v = s.v + on(0.05 * torch.randn(s.v.shape, generator=g, dtype=F64))
     # off the lattice: no pair distance sits exactly at a kink of the pressure terms
-    x = s.x + 0.05 * scene.spacing * torch.randn(s.x.shape, generator=g, dtype=F64).to(dtype)
+    x = s.x + on(0.05 * scene.spacing * torch.randn(s.x.shape, generator=g, dtype=F64))
     return s.replace(x=x, v=v, alpha=alpha)
 
 
@@ -422,7 +426,7 @@ def test_simulator_parameter_gradient_matches_finite_difference():
 @pytest.mark.parametrize("solver,mixture", COMBOS[:2])
 def test_cuda_step_gradcheck(solver, mixture):
     sc = tiny_scene(solver, mixture)
-    s = tiny_state(sc).to("cuda")
+    s = tiny_state(sc, device="cuda")
     ins = [t.cuda() for t in (*state_inputs(s), *param_tensors(sc))]
     assert gradcheck(rollout_fn(s, 1), req(*ins), fast_mode=solver != "dfsph")
 
@@ -444,7 +448,7 @@ def test_cuda_op_gradcheck():
 @pytest.mark.cuda
 def test_cuda_gradients_same_on_non_default_stream():
     sc = tiny_scene()
-    s = tiny_state(sc).to("cuda")
+    s = tiny_state(sc, device="cuda")
 
     def grads():
         sim = tm.Simulator(sc).cuda()

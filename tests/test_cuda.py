@@ -55,3 +55,13 @@ def test_cuda_nondefault_stream():
         b = run(scene.initial_state(device="cuda"), 20)
     stream.synchronize()
     torch.testing.assert_close(a.x, b.x, rtol=0, atol=0)
+
+
+def test_cuda_train_device_gets_an_index():
+    """``--device cuda`` (and ``auto`` on a GPU host) must name a device index before
+    ``torch.cuda.set_device`` (found on the GPU host: a bare 'cuda' raised)."""
+    from models.train import _device
+
+    for spec in ("cuda", "auto"):
+        dev = _device(spec, 0, 1)
+        assert dev.type == "cuda" and dev.index == torch.cuda.current_device()

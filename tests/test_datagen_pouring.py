@@ -238,3 +238,24 @@ def test_mix_recipes_include_pouring():
         w = {k: v["weight"] for k, v in r.families.items()}
         assert "pouring" in w and w["pouring"] <= share * sum(w.values()), (name, w)
         assert "pouring" in r.card_path.read_text()
+
+
+def test_park_position_on_the_domain_corner_is_inside_bounds(tmp_path):
+    """The park position is the domain's lower corner stored in float32; -0.025 m rounds
+    below the float64 bound -0.025 and must not be reported (seen on a mix2d run)."""
+    import h5py
+
+    from torchmix.io.checks import _check_emitted
+
+    with h5py.File(tmp_path / "t.h5", "w") as f:
+        g = f.create_group("00000")
+        g.create_dataset("active_count", data=np.array([8, 9, 10], np.int64))
+        bounds = np.array([[-0.025, 1.015], [-0.025, 0.535]])
+        park = np.float32([-0.025, -0.025])
+        P: list[str] = []
+        _check_emitted(g, {"emitted_count": 2, "park_position": park}, "t", 10, 3, 2,
+                       bounds, P)
+        assert P == []
+        _check_emitted(g, {"emitted_count": 2, "park_position": np.float32([-0.03, 0.0])},
+                       "t", 10, 3, 2, bounds, P)
+        assert len(P) == 1 and "outside bounds" in P[0]

@@ -80,13 +80,13 @@ def test_float64_empty_and_errors():
 
 
 @pytest.mark.cuda
-def test_cuda_matches_cpu():
+def test_cuda_matches_brute_force():
+    """On the GPU against the O(N^2) reference (the GPU host has no Warp CPU backend)."""
     g = torch.Generator().manual_seed(0)
-    x = torch.rand(20000, 3, generator=g)
-    batch = torch.randint(0, 16, (20000,), generator=g)
-    cpu = radius_graph(x, 0.03, batch)
-    gpu = radius_graph(x.cuda(), 0.03, batch.cuda())
-    assert gpu.is_cuda
-    assert torch.equal(gpu.cpu(), cpu)
-    small = x[:2000].cuda()
-    assert torch.equal(radius_graph(small, 0.1).cpu(), brute_force(small.cpu(), 0.1))
+    x = torch.rand(8000, 3, generator=g).cuda()
+    batch = torch.randint(0, 16, (8000,), generator=g).cuda()
+    gpu = radius_graph(x, 0.05, batch)
+    assert gpu.is_cuda and gpu.shape[1] > 1000
+    assert torch.equal(gpu, brute_force(x, 0.05, batch))
+    small = x[:2000]
+    assert torch.equal(radius_graph(small, 0.1), brute_force(small, 0.1))

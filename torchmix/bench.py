@@ -13,6 +13,7 @@ backward through a short rollout with each pressure-gradient mode and with check
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import platform
 import sys
@@ -52,13 +53,16 @@ def _sync(device: torch.device) -> None:
 
 def measure(scene, device: torch.device, warmup: int, steps: int) -> dict:
     """Run ``warmup`` then ``steps`` timed steps; figures of the timed part."""
+    if device.type == "cuda":  # memory of this scene only: earlier runs' buffers freed
+        gc.collect()
+        torch.cuda.empty_cache()
+        base = torch.cuda.memory_allocated(device)
     s = scene.initial_state(device=device)
     vol0 = s.phase_volume()
     for _ in range(warmup):
         s = step(s)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-        base = torch.cuda.memory_allocated(device)
     _sync(device)
     it_den = it_div = 0
     err = 0.0
@@ -73,9 +77,8 @@ def measure(scene, device: torch.device, warmup: int, steps: int) -> dict:
     drift = ((s.phase_volume() - vol0) / vol0).abs().max().item()
     n = scene.particle_count
     mem = float("nan")
-    if device.type == "cuda":
-        mem = (torch.cuda.max_memory_allocated(device)) / n
-        del base
+    if device.type == "cuda":  # solver buffers, states and temporaries of the timed steps
+        mem = (torch.cuda.max_memory_allocated(device) - base) / n
     per_step = wall / steps
     return {
         "dim": scene.dim, "N": n, "Nb": scene.boundary.count, "dt_ms": scene.dt * 1e3,
@@ -121,6 +124,14 @@ def conservation(device: torch.device, steps: int, n: int) -> None:
         sys.stdout.flush()
 
 
+def stiffest_wcsph(scene):
+    """The WCSPH scene with the stiffest equation of state its dt allows (as the
+    reproduction report runs it)."""
+    from .reproduce import stiffest_wcsph as stiffest
+
+    return stiffest(scene)
+
+
 def paper(device: torch.device, warmup: int, steps: int) -> None:
     """The paper's 3D dam break (Fig. 4 setting, ~203k particles): ours with IISPH and
     DFSPH at dt 1 ms, and the previous work (Ren et al. 2014, WCSPH, dt 0.2 ms) measured
@@ -131,7 +142,9 @@ def paper(device: torch.device, warmup: int, steps: int) -> None:
 
     runs = [("ours, IISPH, dt 1 ms", sc(dt=1e-3, solver="iisph")),
             ("ours, DFSPH, dt 1 ms", sc(dt=1e-3, solver="dfsph")),
-            ("Ren et al. 2014, WCSPH, dt 0.2 ms", sc(dt=2e-4, solver="wcsph", mixture="ren2014"))]
+            ("Ren et al. 2014, WCSPH, dt 0.2 ms",
+             stiffest_wcsph(sc(dt=2e-4, solver="wcsph", mixture="ren2014",
+                               wcsph_compression=0.1)))]
     print(f"\npaper dam break (3D, spacing 0.01 m) on {device_name(device)}")
     print("| method | " + HEADER[2:])
     print("|---" * 13 + "|")

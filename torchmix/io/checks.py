@@ -304,7 +304,9 @@ def _check_emitted(g: h5py.Group, a, where: str, nf: int, T: int, D: int, bounds
                  f"{ne}), got {pp!r}")
     else:
         park = np.asarray(pp, np.float64).astype(np.float32)
-        if bounds is not None and ((park < bounds[:, 0]) | (park > bounds[:, 1])).any():
+        tol = 1e-6 * (1.0 + np.abs(bounds).max()) if bounds is not None else 0.0
+        if bounds is not None and ((park < bounds[:, 0] - tol)
+                                   | (park > bounds[:, 1] + tol)).any():  # float32 park
             P.append(f"{where}: park_position {park.tolist()} is outside bounds")
     if not has:
         P.append(f"{where}: emitted_count={ne} needs the active_count [T] dataset")
