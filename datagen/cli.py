@@ -223,10 +223,9 @@ def _summary(recipe, out: Path, recs: list[dict], fails: list[str], elapsed: flo
     lines.append(f"    re-drawn after blow-up: {rej} (see {out}/logs/rejections.jsonl)")
     if fails:
         lines.append(f"    FAILED: {len(fails)} trajectories (see {out}/logs/generate.log)")
-    frames = sum(r.get("frames", 0) for r in recs)
-    traj_dir = out / "trajectories"
-    per_frame = (f", {generator.folder_bytes(traj_dir) / frames:,.0f} bytes/frame"
-                 if frames and traj_dir.is_dir() else "")
+    frames = sum(r.get("frames", 0) for r in recs)  # the trajectories of this run
+    per_frame = (f", {sum(r.get('bytes', 0) for r in recs) / frames:,.0f} bytes/frame "
+                 f"(this run's {n} trajectory files)" if frames else "")
     lines.append(f"    on disk: {_human(size)} in {out}{per_frame}")
     if finalized:
         lines.append(f"    complete: {recipe.splits}; check with "

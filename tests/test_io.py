@@ -248,3 +248,17 @@ def test_pack_split_is_self_contained(dataset, tmp_path_factory):
         assert f.get("00000", getlink=True).__class__ is h5py.HardLink
         nf = raw[("train", 2)].shape[1]
         np.testing.assert_array_equal(f["00002/position"][:, :nf], raw[("train", 2)])
+
+
+def test_atomic_writes_get_the_usual_file_mode(tmp_path):
+    """Temp-file-and-rename writes must not leave mkstemp's 0600 (shared datasets)."""
+    import os
+    import stat
+
+    from torchmix.io.format import atomic_write_text
+
+    mask = os.umask(0)
+    os.umask(mask)
+    atomic_write_text(tmp_path / "a.json", "{}")
+    assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~mask
+    assert 0o666 & ~mask != 0o600  # the check means something under the usual umask

@@ -214,9 +214,21 @@ def _fsync_dir(path: Path) -> None:
         pass
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_MODE = 0o666 & ~_umask()  # what open() would give: mkstemp makes 0600 files
+
+
 def _tmp_name(final: Path) -> Path:
     fd, name = tempfile.mkstemp(prefix=final.name + TMP_MARK, dir=final.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, _MODE)  # shared datasets: readable by the group / others per umask
+    finally:
+        os.close(fd)
     return Path(name)
 
 
