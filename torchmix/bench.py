@@ -268,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--conservation", type=int, default=0, metavar="STEPS",
                    help="also run a long 2D dam break of STEPS steps and print drift")
     p.add_argument("--conservation-n", type=int, default=20000)
+    p.add_argument("--warm-start", action="store_true",
+                   help="DFSPH density solves start from the previous step's stiffness "
+                        "(Scene.warm_start) in the size table")
     p.add_argument("--grad", action="store_true",
                    help="also measure the autograd overhead (2D dam breaks)")
     p.add_argument("--grad-sizes", type=int, nargs="+", default=None,
@@ -278,12 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(a.device)
     sizes = a.sizes or ([1000, 5000, 20000] if device.type == "cpu"
                         else [10_000, 100_000, 1_000_000, 2_000_000])
-    print(f"torchmix bench on {device_name(device)}; torch {torch.__version__}")
+    print(f"torchmix bench on {device_name(device)}; torch {torch.__version__}"
+          + ("; DFSPH warm start on" if a.warm_start else ""))
     print(HEADER)
     print("|---" * 12 + "|")
     for dim in a.dims:
         for n in sizes:
-            r = measure(dam_break_for(dim, n), device, a.warmup, a.steps)
+            r = measure(dam_break_for(dim, n, warm_start=a.warm_start), device, a.warmup,
+                        a.steps)
             print(row(r))
             sys.stdout.flush()
     if a.paper:
