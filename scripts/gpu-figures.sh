@@ -1,0 +1,113 @@
+#!/usr/bin/env bash
+# Make the GPU figures of docs/benchmarks.md, docs/reproduction and docs/gns-mix2d.
+#
+#   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
+#
+# Sections: tests bench grad reproduce datagen gns-data gns-train gns-eval
+# Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
+# BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
+# PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
+# (default "train=96 valid=8 test=8"), GNS_SET (more overrides), TRAIN_MINUTES (default 15), MPS=1 (start the CUDA
+# MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control exists).
+# Run from the project root with torchmix importable (pip install -e ., or PYTHONPATH).
+set -u
+OUT=${OUT:-out/gpu-figures}
+DEVICE=${DEVICE:-cuda:0}
+BUDGET=${BUDGET:-3600}
+PY=${PYTHON:-python3}
+GNS_DATA=${GNS_DATA:-$OUT/mix2d-subset}
+GNS_SPLITS=${GNS_SPLITS:-"train=96 valid=8 test=8"}
+TRAIN_MINUTES=${TRAIN_MINUTES:-15}
+export PYTHONUNBUFFERED=1 TQDM_MININTERVAL=20
+mkdir -p "$OUT"
+T0=$(date +%s)
+left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
+
+# step MAX_SECONDS cmd...: run cmd, bounded by MAX_SECONDS and the budget left
+step() {
+  local m=$1; shift
+  local l; l=$(left)
+  local t=$(( m < l ? m : l ))
+  if [ "$t" -le 5 ]; then echo "### SKIP (no time left): $*"; return 0; fi
+  echo "### $(date +%T) [+$(( $(date +%s) - T0 ))s, limit ${t}s] $*"
+  timeout -s INT -k 15 "$t" "$@"
+  echo "### rc=$? after +$(( $(date +%s) - T0 ))s"
+}
+
+# the GNS subset's overrides: splits, plus GNS_SET ("simulation.frames=12 ..." for a dry run)
+splits() {
+  local a=() kv
+  for kv in $GNS_SPLITS; do a+=(--set "splits.$kv"); done
+  for kv in ${GNS_SET:-}; do a+=(--set "$kv"); done
+  echo "${a[@]}"
+}
+
+sec_tests() { step 300 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rA; }
+
+sec_bench() {
+  step 300 $PY -m torchmix.bench --device "$DEVICE" --paper --conservation 10000 \
+    --conservation-n 2000
+  step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
+    --warm-start
+}
+
+sec_grad() { step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 10000 --grad; }
+
+sec_reproduce() { step 400 $PY -m torchmix.reproduce --device "$DEVICE" --out "$OUT/reproduction"; }
+
+sec_datagen() {
+  # throughput per GPU: workers 1 / 4 / 8 on small mix2d subsets, then mix3d
+  local w n
+  for w in 1 4 8; do
+    n=$(( 2 * w ))
+    step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w$w" --device "$DEVICE" --workers $w \
+      --no-previews --set splits.train=$n --set splits.valid=1 --set splits.test=1
+  done
+  if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control >/dev/null; then
+    nvidia-cuda-mps-control -d && echo "### MPS daemon started"
+    step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w8-mps" --device "$DEVICE" --workers 8 \
+      --no-previews --set splits.train=16 --set splits.valid=1 --set splits.test=1
+    echo quit | nvidia-cuda-mps-control
+  fi
+  step 200 $PY -m datagen mix3d --out "$OUT/mix3d-w8" --device "$DEVICE" --workers 8 \
+    --no-previews --set splits.train=14 --set splits.valid=1 --set splits.test=1
+}
+
+sec_gns-data() {
+  # shellcheck disable=SC2046
+  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 $(splits)
+  $PY -m torchmix.io validate "$GNS_DATA" | tail -3
+}
+
+sec_gns-train() {
+  local head
+  for head in node flux; do  # side by side on one GPU; --resume continues a cut run
+    step $(awk "BEGIN{print int(60 * $TRAIN_MINUTES + 300)}") $PY -m models train --data "$GNS_DATA" \
+      --out "$OUT/gns-$head" --device "$DEVICE" --minutes "$TRAIN_MINUTES" --resume \
+      --phase-head $head --batch-size 4 --lr 3e-4 --lr-final 1e-6 --lr-decay-steps 50000 \
+      --val-every 1000 --ckpt-every 1000 --log-every 100 --workers 3 --no-progress \
+      > "$OUT/train-$head.log" 2>&1 &
+  done
+  wait
+  for head in node flux; do echo "== $head"; tail -3 "$OUT/gns-$head/log.csv"; done
+}
+
+sec_gns-eval() {
+  local head ck
+  for head in node flux; do
+    ck=$OUT/gns-$head/best.pt; [ -f "$ck" ] || ck=$OUT/gns-$head/last.pt
+    step 200 $PY -m models evaluate --ckpt "$ck" --data "$GNS_DATA" \
+      --out "$OUT/gns-$head/evaluate" --device "$DEVICE" --render 2
+  done
+  ck=$OUT/gns-node/best.pt; [ -f "$ck" ] || ck=$OUT/gns-node/last.pt
+  step 400 $PY -m models bench --ckpt "$ck" --data "$GNS_DATA" --out "$OUT/bench-learned" \
+    --device "$DEVICE" --trajectories 4
+}
+
+ALL="tests bench grad reproduce datagen gns-data gns-train gns-eval"
+[ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { sed -n 2,13p "$0"; exit 0; }
+nvidia-smi -L 2>/dev/null
+for s in ${@:-$ALL}; do
+  case " $ALL " in *" $s "*) ;; *) echo "unknown section $s (one of: $ALL)"; exit 2;; esac
+  "sec_$s" 2>&1 | tee "$OUT/$s.log"
+done
