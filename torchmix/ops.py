@@ -11,7 +11,10 @@ Two paths:
 * fast (no gradient wanted: ``torch.is_grad_enabled()`` is off, or no floating input
   requires grad, or the kernel has no floating output): a plain ``wp.launch`` into the
   given output tensors; nothing is recorded. Views of long-lived buffers can be cached
-  with :func:`cache_view`, so a launch costs what ``wp.launch`` costs.
+  with :func:`cache_view`, and the launch itself is recorded once
+  (``wp.launch(record_cmd=True)``) and replayed while its arguments are the same
+  (tensors by pointer, shape, strides and dtype): a repeated launch skips Warp's
+  argument packing (a 2D step of 100 particles on the CPU: 1.23 -> 0.86 ms).
 * differentiable: a ``torch.autograd.Function`` (:class:`_KernelFunction`) whose
   forward launches the kernel into the given (fresh) output tensors and saves the
   input tensors; its backward launches Warp's adjoint kernel
@@ -91,11 +94,71 @@ def _view(t: torch.Tensor, dtype) -> Any:
     return wp.from_torch(t.detach().contiguous(), dtype=dtype)
 
 
+_STREAMS: dict[int, Any] = {}
+
+
 def warp_stream(device: torch.device):
-    """Warp's handle on PyTorch's current CUDA stream of ``device`` (None on CPU)."""
+    """Warp's handle on PyTorch's current CUDA stream of ``device`` (None on CPU);
+    one Warp stream object per CUDA stream, made once."""
     if device.type != "cuda":
         return None
-    return wp.stream_from_torch(torch.cuda.current_stream(device))
+    ts = torch.cuda.current_stream(device)
+    ws = _STREAMS.get(ts.cuda_stream)
+    if ws is None:
+        ws = _STREAMS[ts.cuda_stream] = wp.stream_from_torch(ts)
+    return ws
+
+
+_CPU = []
+
+
+def _cpu_device():
+    if not _CPU:
+        _CPU.append(wp.get_device("cpu"))
+    return _CPU[0]
+
+
+# Recorded launches of the fast path (``wp.launch(record_cmd=True)``), replayed while
+# every argument is the same: a tensor by (pointer, shape, strides, dtype), which fixes
+# its Warp array struct exactly, any other value by equality. Replaying skips Warp's
+# argument packing, most of a small launch's host cost.
+_CMDS: dict[tuple, Any] = {}
+_CMDS_MAX = 4096
+
+
+def _key(v) -> Any:
+    if isinstance(v, torch.Tensor):
+        if not v.is_contiguous():  # its view would be a temporary copy: never cached
+            raise TypeError
+        return (v.data_ptr(), v.shape, v.stride(), v.dtype)
+    return v
+
+
+def _value_key(v) -> Any:
+    if isinstance(v, torch.Tensor):  # a by-value argument is packed as its current value
+        raise TypeError
+    return v
+
+
+def _fast_launch(kernel, dim, spec, values, device, stream) -> None:
+    try:
+        key = (kernel, dim, id(device), id(stream),
+               *[_key(v) if sp[0] else _value_key(v) for sp, v in zip(spec, values, strict=True)])
+        cmd = _CMDS.get(key)
+    except TypeError:  # unhashable by-value argument or non-contiguous tensor
+        key = cmd = None
+    if cmd is None:
+        cmd = wp.launch(kernel, dim=dim, inputs=_args(spec, values),
+                        device=device if stream is None else None, stream=stream,
+                        record_cmd=True)
+        if key is not None:
+            # keep the packed parameters only (raw pointers), not the arrays: the
+            # command must not keep the tensors alive
+            cmd.fwd_args = cmd.adj_args = None
+            if len(_CMDS) >= _CMDS_MAX:
+                _CMDS.clear()
+            _CMDS[key] = cmd
+    cmd.launch(stream)
 
 
 def _args(spec, values) -> list:
@@ -139,9 +202,8 @@ def launch(kernel, dim: int, inputs: Sequence, outputs: Sequence,
             if tdev.type == "cuda":
                 stream = warp_stream(tdev)
             else:
-                device = wp.device_from_torch(tdev)
-        wp.launch(kernel, dim=dim, inputs=_args(spec, values),
-                  device=device if stream is None else None, stream=stream)
+                device = _cpu_device()
+        _fast_launch(kernel, dim, spec, values, device, stream)
         return tuple(outputs)
     tensor_pos = [k for k in range(n_in) if isinstance(values[k], torch.Tensor)]
     out_pos = [k for k in range(n_in, len(values)) if isinstance(values[k], torch.Tensor)]
