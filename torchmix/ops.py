@@ -14,7 +14,8 @@ Two paths:
   with :func:`cache_view`, and the launch itself is recorded once
   (``wp.launch(record_cmd=True)``) and replayed while its arguments are the same
   (tensors by pointer, shape, strides and dtype): a repeated launch skips Warp's
-  argument packing (a 2D step of 100 particles on the CPU: 1.23 -> 0.86 ms).
+  argument packing (a 2D step of 100 particles on the CPU: 1.26-1.33 -> 0.94-1.01 ms,
+  same run; `TORCHMIX_LAUNCH_CACHE=0` turns it off).
 * differentiable: a ``torch.autograd.Function`` (:class:`_KernelFunction`) whose
   forward launches the kernel into the given (fresh) output tensors and saves the
   input tensors; its backward launches Warp's adjoint kernel
@@ -41,6 +42,7 @@ Under ``torch.compile`` a step runs with graph breaks around each launch.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -124,6 +126,8 @@ def _cpu_device():
 # argument packing, most of a small launch's host cost.
 _CMDS: dict[tuple, Any] = {}
 _CMDS_MAX = 4096
+# TORCHMIX_LAUNCH_CACHE=0 turns the replay off (every launch packs its arguments)
+_CACHE_ON = os.environ.get("TORCHMIX_LAUNCH_CACHE", "1") != "0"
 
 
 def _key(v) -> Any:
@@ -141,6 +145,10 @@ def _value_key(v) -> Any:
 
 
 def _fast_launch(kernel, dim, spec, values, device, stream) -> None:
+    if not _CACHE_ON:
+        wp.launch(kernel, dim=dim, inputs=_args(spec, values),
+                  device=device if stream is None else None, stream=stream)
+        return
     try:
         key = (kernel, dim, id(device), id(stream),
                *[_key(v) if sp[0] else _value_key(v) for sp, v in zip(spec, values, strict=True)])
