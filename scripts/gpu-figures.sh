@@ -49,6 +49,9 @@ sec_bench() {
     --conservation-n 2000
   step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
     --warm-start
+  # the launch replay of torchmix.ops off: the peer of the small-scene rows above
+  step 200 env TORCHMIX_LAUNCH_CACHE=0 $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 \
+    --sizes 10000 100000
 }
 
 sec_grad() { step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 10000 --grad; }
