@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import torch
 
+from torchmix.kernels import dfsph as k_dfsph
+
 ALPHA_EPS = 1e-6  # torchmix.kernels.mixture.ALPHA_EPS: "phase absent" threshold
 
 
@@ -129,16 +131,34 @@ def _grads(x, xb, h, sigma):
     return cubic_grad(pair_diff(x, x), h, sigma), cubic_grad(pair_diff(x, xb), h, sigma)
 
 
+def wall_density(x, nbr, xb, bnbr, vol_b, rho0, h, sigma):
+    """rho_b_i = rho0_i + sum_j w_ij (rho0_j - rho0_i) / sum_j w_ij with
+    w_ij = max(-grad W_ij . B_i, 0)^2, B_i = sum_b V_b grad W_ib (rho0_i where the sum of
+    weights is 0), the correction times t / (t + WALL_FADE^2) with t = |B_i|^2 h^2: the
+    rest density the walls lend particle i."""
+    g, gb = _grads(x, xb, h, sigma)
+    fb = (bnbr.to(x.dtype) * vol_b[None, :])[..., None]
+    B = (fb * gb).sum(1)
+    w = nbr * (-(g * B[:, None, :]).sum(-1)).clamp(min=0.0) ** 2
+    num = (w * (rho0[None, :] - rho0[:, None])).sum(1)
+    den = w.sum(1)
+    t = (B * B).sum(-1) * h * h
+    fade = t / (t + k_dfsph.WALL_FADE**2)
+    return rho0 + fade * num / den.clamp(min=1e-30)
+
+
 def dfsph_diagonal(x, nbr, xb, bnbr, vol_b, rho0, gamma, V0, h, sigma):
     """D_i = gamma_i G_i . H_i + V0 m_i sum_j gamma_j |grad W_ij|^2 with
-    G_i = sum_j m_j grad W_ij + rho0_i sum_b V_b grad W_ib,
-    H_i = V0 sum_j grad W_ij + sum_b V_b grad W_ib,  m_i = V0 rho0_i."""
+    G_i = sum_j m_j grad W_ij + rho_b_i sum_b V_b grad W_ib,
+    H_i = V0 sum_j grad W_ij + sum_b V_b grad W_ib,  m_i = V0 rho0_i,
+    rho_b_i = :func:`wall_density`."""
     g, gb = _grads(x, xb, h, sigma)
     m = V0 * rho0
     f = nbr[..., None].to(x.dtype)
     fb = (bnbr.to(x.dtype) * vol_b[None, :])[..., None]
     bsum = (fb * gb).sum(1)
-    G = (f * m[None, :, None] * g).sum(1) + rho0[:, None] * bsum
+    rho_b = wall_density(x, nbr, xb, bnbr, vol_b, rho0, h, sigma)
+    G = (f * m[None, :, None] * g).sum(1) + rho_b[:, None] * bsum
     H = V0 * (f * g).sum(1) + bsum
     S = (nbr * gamma[None, :] * (g * g).sum(-1)).sum(1)
     return gamma * (G * H).sum(1) + V0 * m * S
@@ -179,12 +199,13 @@ def dfsph_kappa(x, v, nbr, xb, vb, bnbr, vol_b, rho_hat, factor, V0, h, sigma, d
 
 def pressure_accel(x, nbr, xb, bnbr, vol_b, rho0, gamma, kappa, V0, h, sigma):
     """a_i = -gamma_i [sum_j m_j (kappa_i + kappa_j) grad W_ij
-    + rho0_i kappa_i sum_b V_b grad W_ib]."""
+    + rho_b_i kappa_i sum_b V_b grad W_ib] (rho_b_i = :func:`wall_density`)."""
     g, gb = _grads(x, xb, h, sigma)
     m = V0 * rho0
     coef = nbr * m[None, :] * (kappa[:, None] + kappa[None, :])
     fluid = (coef[..., None] * g).sum(1)
-    bound = rho0[:, None] * kappa[:, None] * ((bnbr * vol_b[None, :])[..., None] * gb).sum(1)
+    rho_b = wall_density(x, nbr, xb, bnbr, vol_b, rho0, h, sigma)
+    bound = rho_b[:, None] * kappa[:, None] * ((bnbr * vol_b[None, :])[..., None] * gb).sum(1)
     return -gamma[:, None] * (fluid + bound)
 
 

@@ -320,9 +320,12 @@ FD_CASES = [  # dtype, steps, step along the state directions, relative paramete
 def test_rollout_matches_finite_differences(dtype, steps, eps_state, eps_param, rtol):
     """d loss / d theta of a 2D rollout against central differences: along a random
     direction in x and in v (directions ~1 % of the spacing and 0.05 m/s), and for the
-    last entry of each parameter (densities[1], Cm, Dm, viscosity, gravity_y)."""
+    last entry of each parameter (densities[1], Cm, Dm, viscosity, gravity_y).
+    State seed 1: from seed 0 the float32 differences (step 3e-2) cross a kink of the
+    pressure solve's max(error, 0) since the walls mirror the neighbours' rest density
+    (kernels/dfsph.py wall_density); the float64 gradient matched there too."""
     sc = tiny_scene()
-    s = tiny_state(sc, dtype=dtype)
+    s = tiny_state(sc, dtype=dtype, seed=1)
     g = torch.Generator().manual_seed(3)
     w = [torch.randn(t.shape, generator=g, dtype=F64).to(dtype) for t in (s.x, s.v, s.alpha)]
     loss = _rollout_loss(sc, s, steps, w, dtype)

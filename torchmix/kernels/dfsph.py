@@ -2,14 +2,17 @@
 
 Pressure acceleration of particle i, with kappa = p / rho^2:
     a_i = -gamma_i [ sum_j m_j (kappa_i + kappa_j) grad W_ij
-                     + rho0_i kappa_i sum_b V_b grad W_ib ]
+                     + rho_b_i kappa_i sum_b V_b grad W_ib ]
 Density ratio rate:  D(rho_hat_i)/Dt = V0 sum_j v_ij . grad W_ij + sum_b V_b (v_i - v_b) . grad W_ib
 Linearising the rate in kappa_i alone gives the diagonal
     D_i = gamma_i G_i . H_i + V0 m_i sum_j gamma_j |grad W_ij|^2,
-    G_i = sum_j m_j grad W_ij + rho0_i sum_b V_b grad W_ib,
+    G_i = sum_j m_j grad W_ij + rho_b_i sum_b V_b grad W_ib,
     H_i = V0 sum_j grad W_ij + sum_b V_b grad W_ib,
-and ``dfsph_factor = 1 / D_i``. Density solver: kappa_i = max(rho_hat* - 1, 0) / (dt^2 D_i)
-with rho_hat* = rho_hat + dt D(rho_hat)/Dt; divergence solver:
+and ``dfsph_factor = 1 / D_i``. The walls lend particle i the rest density rho_b_i
+(:func:`wall_density`: rho0_i for one phase; the heavier neighbours' where a lighter
+particle lies under a heavier phase at a wall, which rho0_i let sink through the walls).
+Density solver: kappa_i = max(rho_hat* - 1, 0) / (dt^2 D_i) with
+rho_hat* = rho_hat + dt D(rho_hat)/Dt; divergence solver:
 kappa_i = max(Drho_hat/Dt, 0) / (dt D_i).
 """
 
@@ -19,6 +22,10 @@ import warp as wp
 
 from . import sph
 
+WALL_FADE = 0.25
+"""|B| h at which :func:`wall_density`'s correction is half on (|B| h ~ 1 next to a flat
+wall)."""
+
 
 def build(s):
     V = wp.types.vector(3, s)
@@ -26,6 +33,81 @@ def build(s):
     kernel_grad = k.kernel_grad
 
     M = wp.types.matrix((3, 3), s)
+
+    @wp.func
+    def wall_gradient(
+        i: int,
+        x: wp.array(dtype=V),
+        xb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        h: s,
+        sigma: s,
+    ) -> V:
+        """B_i = sum_b V_b grad W_ib."""
+        xi = x[i]
+        B = V(s(0.0), s(0.0), s(0.0))
+        for n in range(bcount[i]):
+            b = bnbr[i, n]
+            B += vol_b[b] * kernel_grad(xi - xb[b], h, sigma)
+        return B
+
+    @wp.func
+    def wall_weight(gw: V, B: V) -> s:
+        """Weight of a fluid neighbour in :func:`wall_density`: the square of its kernel
+        gradient against the walls' (``B = sum_b V_b grad W_ib``), where positive
+        (squared, so that it is smooth where a neighbour beside i along a flat wall
+        has grad W_ij . B = 0)."""
+        c = wp.max(-wp.dot(gw, B), s(0.0))
+        return c * c
+
+    @wp.func
+    def wall_sums(
+        i: int,
+        x: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        rho0: wp.array(dtype=s),
+        B: V,
+        h: s,
+        sigma: s,
+    ) -> V:
+        """(num, den, 0) of :func:`wall_density` for particle i with wall gradient ``B``
+        (returned, not combined here: Warp's adjoint of a non-linear use of a variable
+        carried by a dynamic loop, after the loop in the same function, is wrong)."""
+        xi = x[i]
+        ri = rho0[i]
+        num = s(0.0)
+        den = s(0.0)
+        for n in range(count[i]):
+            j = nbr[i, n]
+            w = wall_weight(kernel_grad(xi - x[j], h, sigma), B)
+            num += w * (rho0[j] - ri)
+            den += w
+        return V(num, den, s(0.0))
+
+    @wp.func
+    def wall_density(ri: s, num: s, den: s, B: V, h: s) -> s:
+        """The rest density rho_b the walls lend particle i (their pseudo-mass is
+        rho_b V_b in the pressure term and the DFSPH factor): rho_b = rho0_i + num / den,
+        num = sum_j w_j (rho0_j - rho0_i), den = sum_j w_j, w_j = max(-grad W_ij . B, 0)^2:
+        the mean rest density of the fluid neighbours across from the walls, weighted by
+        their pull along the wall normal (min_j rho0_j <= rho_b <= max_j rho0_j), i.e. the
+        walls mirror the fluid next to them. Then the walls nearly balance
+        kappa_i sum_j m_j grad W_ij at a flat wall as they do for one phase (where
+        num = 0 and rho_b = rho0_i exactly). With rho_b = rho0_i a light particle under a
+        heavier phase is pushed into the wall by its own pressure (the heavier
+        neighbours' masses outweigh the walls' in the kappa_i term) until the spline
+        gradient saturates; from a density ratio of about 2.5 it can be driven through
+        the walls (2D Rayleigh-Taylor boxes at ratio 2.8-3 blew up). The correction
+        fades out with the walls' pull: times t / (t + WALL_FADE^2), t = |B|^2 h^2."""
+        # faded out where the walls are weak (|B| h << 1; |B| h ~ 1 next to a flat
+        # wall), where num / den (both ~ |B|^2) turns with tiny displacements
+        t = wp.dot(B, B) * h * h
+        fade = t / (t + s(WALL_FADE * WALL_FADE))
+        # branch-free (num = 0 where den = 0)
+        return ri + fade * num / wp.max(den, s(1e-30))
 
     @wp.func
     def factor_sums(
@@ -45,21 +127,24 @@ def build(s):
     ) -> M:
         """Rows G_i, H_i and (S_i, 0, 0), S_i = sum_j gamma_j |grad W_ij|^2."""
         xi = x[i]
+        ri = rho0[i]
         G = V(s(0.0), s(0.0), s(0.0))
         H = V(s(0.0), s(0.0), s(0.0))
         S = s(0.0)
+        B = wall_gradient(i, x, xb, bnbr, bcount, vol_b, h, sigma)
+        rb = ri
+        if bcount[i] > 0:
+            nd = wall_sums(i, x, nbr, count, rho0, B, h, sigma)
+            rb = wall_density(ri, nd[0], nd[1], B, h)
         for n in range(count[i]):
             j = nbr[i, n]
             gw = kernel_grad(xi - x[j], h, sigma)
             G += (V0 * rho0[j]) * gw
             H += V0 * gw
             S += gamma[j] * wp.dot(gw, gw)
-        for n in range(bcount[i]):
-            b = bnbr[i, n]
-            gw = vol_b[b] * kernel_grad(xi - xb[b], h, sigma)
-            G += rho0[i] * gw
-            H += gw
-        return M(G[0], G[1], G[2], H[0], H[1], H[2], S, s(0.0), s(0.0))
+        Gt = G + rb * B
+        Ht = H + B
+        return M(Gt[0], Gt[1], Gt[2], Ht[0], Ht[1], Ht[2], S, s(0.0), s(0.0))
 
     @wp.kernel
     def factor(
@@ -171,17 +256,22 @@ def build(s):
         h: s,
         sigma: s,
     ) -> V:
-        """sum_j m_j (kappa_i + kappa_j) grad W_ij + rho0_i kappa_i sum_b V_b grad W_ib."""
+        """sum_j m_j (kappa_i + kappa_j) grad W_ij + rho_b_i kappa_i sum_b V_b grad W_ib
+        (rho_b_i of :func:`wall_density`)."""
         xi = x[i]
         ki = kappa[i]
+        ri = rho0[i]
         acc = V(s(0.0), s(0.0), s(0.0))
+        B = wall_gradient(i, x, xb, bnbr, bcount, vol_b, h, sigma)
+        rb = ri
+        if bcount[i] > 0:
+            nd = wall_sums(i, x, nbr, count, rho0, B, h, sigma)
+            rb = wall_density(ri, nd[0], nd[1], B, h)
         for n in range(count[i]):
             j = nbr[i, n]
-            acc += (V0 * rho0[j] * (ki + kappa[j])) * kernel_grad(xi - x[j], h, sigma)
-        for n in range(bcount[i]):
-            b = bnbr[i, n]
-            acc += (rho0[i] * ki * vol_b[b]) * kernel_grad(xi - xb[b], h, sigma)
-        return acc
+            gw = kernel_grad(xi - x[j], h, sigma)
+            acc += (V0 * rho0[j] * (ki + kappa[j])) * gw
+        return acc + (rb * ki) * B
 
     @wp.kernel
     def apply_pressure(
