@@ -6,7 +6,7 @@ frames):
 * ``gns``: the checkpoint's autoregressive rollout (graph building included);
 * ``torchmix``: the trajectory's own scene, drawn again by the generator from the
   dataset's recipe and the trajectory's seed (:func:`models.physics.scene_from_recipe`;
-  moving bodies included, emitter scenes left out), else rebuilt from its stored
+  moving bodies and emitters included), else rebuilt from its stored
   attributes (:func:`models.physics.scene_from_trajectory`), simulated from frame 0 with
   ``write_every`` solver steps per frame; frames ``1..history`` are run untimed (they
   include the solver's allocation and Warp's kernel loading), the benchmark frames are
@@ -97,8 +97,9 @@ def _physical(ctx: TrajectoryContext, start: int, steps: int, device: torch.devi
     N, K = f.shape[0], ctx.sample["volume_fraction"].shape[-1]
     pos = ctx.sample["position"][:, start + 1: start + 1 + steps].clone()
     alpha = torch.zeros(N, steps, K, dtype=pos.dtype, device=device)
-    pos[f] = torch.stack(xs, 1).to(pos)
-    alpha[f, :, : ctx.K] = torch.stack(als, 1).to(pos)
+    n0 = int(f.sum())  # rows active at frame 0; emitted rows (after them) are not stored
+    pos[f] = torch.stack(xs, 1)[:n0].to(pos)
+    alpha[f, :, : ctx.K] = torch.stack(als, 1)[:n0].to(pos)
     return {"position": pos, "volume_fraction": alpha}, seconds
 
 
@@ -197,8 +198,9 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
           f"(phase head `{doc['phase_head']}`).\nMSE in m^2; drift relative; density error = "
           "mean max(rho/rho0 - 1, 0). The `torchmix` row re-runs the generator's solver on "
           "the generator's own scene, drawn again from the recipe (its error measures "
-          "reproducibility; emitter scenes are left out of the torchmix rows: `trajectories` "
-          "says how many scenes each row covers).\n\n"
+          "reproducibility; `trajectories` says how many scenes each row covers; in emitter "
+          "scenes the poured particles are simulated but, as in the dataset's windows, not "
+          "scored).\n\n"
           + markdown_table(rows, cols))
     tio.atomic_write_text(out / "bench.md", md)
     _plot(results, out / "speed_accuracy.png", dev_name)

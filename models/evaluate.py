@@ -52,8 +52,8 @@ class TrajectoryContext:
         attrs: its attributes.
         K: its phase count; ``V0`` rest volume [m^D]; ``h`` support radius [m].
         scene: the trajectory's :class:`torchmix.Scene` or None: drawn again from the
-            dataset's recipe when it can be (exact, moving bodies included; not for
-            emitter scenes), else rebuilt from the attributes (closed-box families).
+            dataset's recipe when it can be (exact, moving bodies and emitters
+            included), else rebuilt from the attributes (closed-box families).
         boundary_x / boundary_volume: walls used for the density [Nb, D] / [Nb].
     """
 
@@ -72,8 +72,10 @@ class TrajectoryContext:
         alpha = self.sample["volume_fraction"][self.fluid][..., : self.K]
         self.scene = None
         exact = physics.scene_from_recipe(ds.store.root, a)
-        if exact is not None and not exact.emitters and exact.particle_count == len(pos):
-            self.scene = exact  # the generator's own scene (bodies included)
+        if exact is not None and exact.particle_count == len(pos):
+            # the generator's own scene (bodies and emitters included; a sample holds the
+            # rows active at frame 0, which are the scene's first particle_count rows)
+            self.scene = exact
         else:
             try:
                 self.scene = physics.scene_from_trajectory(
