@@ -49,3 +49,13 @@ def test_recorded_launch_keeps_no_tensor_alive():
     del alpha, rho_k, out
     gc.collect()
     assert all(r() is None for r in refs)
+
+
+def test_zero_threads_launch_nothing():
+    """A launch over 0 threads (e.g. no particles of some kind) runs and records nothing."""
+    a = torch.zeros(0, 2, dtype=torch.float64)
+    rho_k = torch.tensor([1000.0, 1300.0], dtype=torch.float64)
+    with torch.no_grad():
+        out = props(a, rho_k, [torch.zeros(0, dtype=torch.float64),
+                               torch.zeros(0, dtype=torch.float64)])
+    assert out[0].shape == (0,)

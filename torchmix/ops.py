@@ -144,8 +144,17 @@ def _value_key(v) -> Any:
     return v
 
 
+def _size(dim) -> int:
+    if isinstance(dim, int):
+        return dim
+    n = 1
+    for d in dim:
+        n *= int(d)
+    return n
+
+
 def _fast_launch(kernel, dim, spec, values, device, stream) -> None:
-    if not _CACHE_ON:
+    if not _CACHE_ON or not _size(dim):  # (wp.launch records nothing for 0 threads)
         wp.launch(kernel, dim=dim, inputs=_args(spec, values),
                   device=device if stream is None else None, stream=stream)
         return
