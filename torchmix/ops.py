@@ -168,6 +168,10 @@ def _fast_launch(kernel, dim, spec, values, device, stream) -> None:
         cmd = wp.launch(kernel, dim=dim, inputs=_args(spec, values),
                         device=device if stream is None else None, stream=stream,
                         record_cmd=True)
+        if cmd is None:  # nothing recorded (Warp had nothing to launch): launch plainly
+            wp.launch(kernel, dim=dim, inputs=_args(spec, values),
+                      device=device if stream is None else None, stream=stream)
+            return
         if key is not None:
             # keep the packed parameters only (raw pointers), not the arrays: the
             # command must not keep the tensors alive
