@@ -342,7 +342,7 @@ def build(s):
 
     return SimpleNamespace(factor=factor, kappa=kappa, apply_pressure=apply_pressure,
                            pressure_accel=pressure_accel, density_rate=density_rate,
-                           warm_kappa=warm_kappa)
+                           warm_kappa=warm_kappa, pressure_sum=pressure_sum)
 
 
 F32 = build(wp.float32)

@@ -1,0 +1,509 @@
+"""Many scenes advanced by one set of kernel launches (forward only, DFSPH + dfmm).
+
+On a GPU a small scene (a few thousand particles) is launch bound: a step costs the
+same ~2 ms whatever N. :class:`BatchedScene` stacks the particles of B scenes into one
+set of arrays (scene b owns rows ``[starts[b], starts[b] + counts[b])``) and
+:func:`step` advances all of them with the launches of one step.
+
+Isolation: the neighbour search uses a *grouped* Warp hash grid (group = scene id), so a
+query visits only its own scene's points. Scenes therefore keep their own coordinates
+(no translation, so float32 positions round exactly as alone), and each scene gets the
+neighbour lists it gets alone, in the same order. Per-scene parameters (phase
+densities, Cm, Dm, viscosity h c_s, gravity, domain, mixture on/off) are tables indexed
+by a per-particle scene id (kernels in :mod:`torchmix.kernels.batch`). Phases are
+padded to Kmax: a scene with fewer phases has alpha = 0 in the padded columns, which
+add exact zeros everywhere (and stay 0).
+
+Pressure solves converge per scene: each Jacobi iteration computes every scene's mean
+error (float64 sums over the scene id), a scene that meets its own stopping rule
+(``it >= min_iterations and err <= tol`` or ``it >= max_iterations``) is frozen (its
+velocities no longer change), and the batch iterates until all are frozen. Each scene
+thus runs exactly the iterations it runs alone, up to the rounding of the error sum
+(float64 here, the dtype of the state alone).
+
+Requirements on the scenes of one batch: same dim, spacing, support_factor, dt,
+solver ``"dfsph"``, warm_start, the mixture ``"dfmm"`` (or one phase), no emitters.
+Everything else (container, walls, moving bodies, fluid, K, densities, Cm, Dm,
+viscosity, speed_scale / sound_speed, gravity, tolerances, iteration bounds,
+neighbour capacities) may differ. Gradients are not supported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import warp as wp
+
+from . import ops
+from .kernels import batch as k_batch
+from .kernels import dfsph as k_dfsph
+from .kernels import forces as k_forces
+from .kernels import neighbors as k_nbr
+from .scene import Scene, cubic_spline_sigma
+from .solver import WARM_START_SCALE, SimulationError
+from .state import State
+
+__all__ = ["BatchedScene", "BatchedState", "BatchError", "step", "rollout"]
+
+
+class BatchError(ValueError):
+    """The scenes (or states) cannot be batched; the message says why."""
+
+
+def _vec3(values) -> tuple[float, float, float]:
+    v = tuple(float(c) for c in values) + (0.0,) * (3 - len(values))
+    return v[:3]
+
+
+@dataclass(frozen=True, eq=False)
+class BatchedScene:
+    """B scenes stacked for one solver (build with :meth:`from_scenes`)."""
+
+    scenes: tuple[Scene, ...]
+    starts: tuple[int, ...]
+    counts: tuple[int, ...]
+    bstarts: tuple[int, ...]
+    bcounts: tuple[int, ...]
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @staticmethod
+    def from_scenes(scenes: Sequence[Scene]) -> BatchedScene:
+        scenes = tuple(scenes)
+        if not scenes:
+            raise BatchError("need at least one scene")
+        s0 = scenes[0]
+        for b, sc in enumerate(scenes):
+            if not isinstance(sc, Scene):
+                raise BatchError(f"scenes[{b}] is not a torchmix.Scene")
+            for name in ("dim", "spacing", "support_factor", "dt", "warm_start"):
+                if getattr(sc, name) != getattr(s0, name):
+                    raise BatchError(
+                        f"scenes[{b}] ({sc.name}) has {name}={getattr(sc, name)!r} but "
+                        f"scenes[0] has {getattr(s0, name)!r}; a batch shares {name}")
+            if sc.solver != "dfsph":
+                raise BatchError(f"scenes[{b}] ({sc.name}): only solver='dfsph' is batched, "
+                                 f"got {sc.solver!r}")
+            if sc.phase_count > 1 and sc.mixture != "dfmm":
+                raise BatchError(f"scenes[{b}] ({sc.name}): only mixture='dfmm' is batched, "
+                                 f"got {sc.mixture!r}")
+            if sc.emitters:
+                raise BatchError(f"scenes[{b}] ({sc.name}) has emitters; emitters are not "
+                                 "batched: step it alone with torchmix.step")
+        counts = tuple(sc.capacity for sc in scenes)
+        starts = tuple(int(c) for c in np.concatenate([[0], np.cumsum(counts)[:-1]]))
+        bcounts = tuple(sc.boundary_count for sc in scenes)
+        bstarts = tuple(int(c) for c in np.concatenate([[0], np.cumsum(bcounts)[:-1]]))
+        return BatchedScene(scenes, starts, counts, bstarts, bcounts)
+
+    @property
+    def size(self) -> int:
+        return len(self.scenes)
+
+    @property
+    def dim(self) -> int:
+        return self.scenes[0].dim
+
+    @property
+    def capacity(self) -> int:
+        return int(sum(self.counts))
+
+    @property
+    def boundary_count(self) -> int:
+        return int(sum(self.bcounts))
+
+    @property
+    def phase_count(self) -> int:
+        """Kmax, the largest phase count (the columns of the batch's alpha)."""
+        return max(sc.phase_count for sc in self.scenes)
+
+    def rows(self, b: int) -> slice:
+        return slice(self.starts[b], self.starts[b] + self.counts[b])
+
+    def initial_state(self, device: Any = "cpu", dtype: Any = None) -> BatchedState:
+        return self.stack([sc.initial_state(device=device, dtype=dtype) for sc in self.scenes])
+
+    def stack(self, states: Sequence[State]) -> BatchedState:
+        """The batch's state from one State per scene (in the order of ``scenes``)."""
+        states = list(states)
+        if len(states) != self.size:
+            raise BatchError(f"need {self.size} states, got {len(states)}")
+        ref = states[0]
+        K = self.phase_count
+        xs, vs, als, acs, ks, ts = [], [], [], [], [], []
+        for b, (sc, st) in enumerate(zip(self.scenes, states, strict=True)):
+            if st.scene is not sc:
+                raise BatchError(f"states[{b}].scene is not scenes[{b}]")
+            if not st._trusted:
+                st.validate()
+            if st.active_count != sc.capacity:
+                raise BatchError(f"states[{b}] has {st.active_count} active rows of "
+                                 f"{sc.capacity}; only fully active states are batched")
+            if st.dtype != ref.dtype or st.device != ref.device:
+                raise BatchError(f"states[{b}] is {st.dtype} on {st.device}, states[0] "
+                                 f"{ref.dtype} on {ref.device}")
+            if st.x.requires_grad or st.v.requires_grad or st.alpha.requires_grad:
+                raise BatchError("the batched solver has no gradients; detach the states")
+            xs.append(st.x)
+            vs.append(st.v)
+            als.append(torch.nn.functional.pad(st.alpha, (0, K - sc.phase_count)))
+            acs.append(st.accel)
+            ts.append(st.t.reshape(1).to(torch.float64))
+            if sc.warm_start:
+                ks.append(torch.zeros(sc.capacity, dtype=ref.dtype, device=ref.device)
+                          if st.kappa is None else st.kappa)
+        kappa = torch.cat(ks) if ks and any(st.kappa is not None for st in states) else None
+        return BatchedState(x=torch.cat(xs), v=torch.cat(vs), alpha=torch.cat(als),
+                            accel=torch.cat(acs), t=torch.cat(ts), batch=self, kappa=kappa,
+                            info=[dict(st.info) for st in states])
+
+
+@dataclass(frozen=True, eq=False)
+class BatchedState:
+    """The stacked state of a :class:`BatchedScene`: x, v, accel [N, D], alpha
+    [N, Kmax], t [B] (float64), kappa [N] or None, info: one dict per scene."""
+
+    x: torch.Tensor
+    v: torch.Tensor
+    alpha: torch.Tensor
+    accel: torch.Tensor
+    t: torch.Tensor
+    batch: BatchedScene
+    kappa: torch.Tensor | None = None
+    info: list = field(default_factory=list)
+
+    @property
+    def device(self) -> torch.device:
+        return self.x.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.x.dtype
+
+    def scene_state(self, b: int) -> State:
+        """Scene b's own State (rows and phases of that scene; tensors are views)."""
+        sc, r = self.batch.scenes[b], self.batch.rows(b)
+        kappa = self.kappa[r] if self.kappa is not None else None
+        return State(x=self.x[r], v=self.v[r], alpha=self.alpha[r, : sc.phase_count],
+                     accel=self.accel[r], t=self.t[b].clone(), scene=sc,
+                     info=dict(self.info[b]) if self.info else {},
+                     active_count=sc.capacity, kappa=kappa, _trusted=True)
+
+    def split(self) -> list[State]:
+        """One State per scene, in the order of the batch's scenes."""
+        return [self.scene_state(b) for b in range(self.batch.size)]
+
+
+class BatchedSolver:
+    """Preallocated buffers and per-scene tables of one BatchedScene on one device."""
+
+    def __init__(self, batch: BatchedScene, device: torch.device, dtype: torch.dtype) -> None:
+        self.batch, self.device, self.dtype = batch, device, dtype
+        self.wp_device = wp.device_from_torch(device)
+        f64 = dtype == torch.float64
+        self.s = wp.float64 if f64 else wp.float32
+        pick = (lambda m: m.F64) if f64 else (lambda m: m.F32)
+        self.kn, self.kb, self.kp, self.kf = pick(k_nbr), pick(k_batch), pick(k_dfsph), \
+            pick(k_forces)
+        self.V = wp.types.vector(3, self.s)
+        scenes = batch.scenes
+        s0 = scenes[0]
+        B, N, K, D, Nb = batch.size, batch.capacity, batch.phase_count, batch.dim, \
+            batch.boundary_count
+        self.B, self.N, self.K, self.D, self.Nb = B, N, K, D, Nb
+        self.h = s0.h
+        self.sigma = cubic_spline_sigma(D, self.h)
+        self.V0 = s0.rest_volume
+        self.dt = s0.dt
+        self.warm = s0.warm_start
+
+        def buf(*shape, dt=dtype):
+            return torch.zeros(shape, dtype=dt, device=device)
+
+        def tab(values, dt=dtype):
+            return torch.as_tensor(np.asarray(values), dtype=dt, device=device).contiguous()
+
+        t = self._t = {}
+        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new"):
+            t[name] = buf(N, 3)
+        t["alpha"] = buf(N, K)
+        t["alpha_new"] = buf(N, K)
+        for name in ("rho0", "gamma", "rho_hat", "factor", "kappa", "err", "kappa_sum"):
+            t[name] = buf(N)
+        t["tau"] = buf(N, 3, 3)
+        mn = max(sc.max_neighbors for sc in scenes)
+        mbn = max(sc.max_boundary_neighbors for sc in scenes)
+        t["nbr"] = buf(N, mn, dt=torch.int32)
+        t["count"] = buf(N, dt=torch.int32)
+        t["bnbr"] = buf(N, mbn, dt=torch.int32)
+        t["bcount"] = buf(N, dt=torch.int32)
+        t["health"] = buf(B * k_nbr.HEALTH_SIZE, dt=torch.int32)
+        t["guard"] = buf(1, dt=torch.int32)
+        t["xf"] = buf(N, 3, dt=torch.float32)
+        t["xb"] = buf(Nb, 3)
+        t["vb"] = buf(Nb, 3)
+        t["xbf"] = buf(Nb, 3, dt=torch.float32)
+        sid = np.concatenate([np.full(c, b) for b, c in enumerate(batch.counts)])
+        bsid = np.concatenate([np.full(c, b) for b, c in enumerate(batch.bcounts)])
+        t["sid"] = tab(sid, torch.int32)
+        t["bsid"] = tab(bsid, torch.int32)
+        self.sid_long = t["sid"].long()
+        self.counts = np.asarray(batch.counts, np.float64)
+        vols = []
+        for b, sc in enumerate(scenes):
+            x, v, _ = sc.boundary_state(torch.zeros((), dtype=torch.float64), device, dtype)
+            r = slice(batch.bstarts[b], batch.bstarts[b] + batch.bcounts[b])
+            t["xb"][r, :D] = x
+            t["vb"][r, :D] = v
+            vols += [sc.boundary.volume] + [bd.volume for bd in sc.bodies]
+        t["vol_b"] = tab(np.concatenate(vols) if vols else np.zeros(0))
+        t["xbf"].copy_(t["xb"])
+        # per-scene tables
+        rho = np.array([list(sc.densities) + [sc.densities[0]] * (K - sc.phase_count)
+                        for sc in scenes])
+        t["rho_k"] = tab(rho)
+        t["Cm"] = tab([sc.Cm for sc in scenes])
+        t["Dm"] = tab([sc.Dm for sc in scenes])
+        # nu h c_s, rounded as the single-scene solver rounds it (a tensor product)
+        t["nu"] = torch.cat([
+            torch.as_tensor(sc.viscosity, dtype=dtype).reshape(1) * (sc.h * float(sc.sound_speed))
+            for sc in scenes]).to(device).contiguous()
+        t["gravity"] = tab([_vec3(sc.gravity) for sc in scenes])
+        self.mix_np = np.array([int(sc.phase_count > 1 and sc.mixture == "dfmm")
+                                for sc in scenes], np.int32)
+        t["mix"] = tab(self.mix_np, torch.int32)
+        lo, hi = [], []
+        for sc in scenes:
+            a, b_ = _vec3(sc.domain[0]), _vec3(sc.domain[1])
+            if D == 2:
+                a, b_ = (a[0], a[1], -self.h), (b_[0], b_[1], self.h)
+            lo.append(a)
+            hi.append(b_)
+        t["lo"], t["hi"] = tab(lo), tab(hi)
+        t["active"] = buf(B, dt=torch.int32)
+        t["all_active"] = torch.ones(B, dtype=torch.int32, device=device)
+        self._active_host = torch.zeros(B, dtype=torch.int32)
+        if device.type == "cuda":
+            self._active_host = self._active_host.pin_memory()
+        self.tol = {True: np.array([sc.tol_divergence for sc in scenes]),
+                    False: np.array([sc.tol_density for sc in scenes])}
+        self.min_it = {True: np.ones(B, np.int64),
+                       False: np.array([sc.min_iterations for sc in scenes])}
+        self.max_it = np.array([sc.max_iterations for sc in scenes])
+        self.body_scenes = [b for b, sc in enumerate(scenes) if sc.bodies]
+
+        V = self.V
+        vec = ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new", "xb", "vb",
+               "gravity", "lo", "hi")
+        w = self._w = {}
+        for name, tensor in t.items():
+            if name in vec:
+                w[name] = ops.cache_view(tensor, V)
+            elif name in ("xf", "xbf"):
+                w[name] = ops.cache_view(tensor, wp.vec3)
+            elif name == "tau":
+                w[name] = ops.cache_view(tensor, self.kb.M)
+            else:
+                w[name] = ops.cache_view(tensor, wp.dtype_from_torch(tensor.dtype))
+        dims = (128, 128, 128) if D == 3 else (256, 256, 1)
+        self.grid = wp.HashGrid(*dims, device=self.wp_device)
+        self.bgrid = None
+        if Nb:
+            self.bgrid = wp.HashGrid(*dims, device=self.wp_device)
+            self.bgrid.build(w["xbf"], float(self.h), groups=w["bsid"])
+
+    # -- helpers ------------------------------------------------------------------
+    def _op(self, kernel, inputs, outputs) -> tuple:
+        return ops.launch(kernel, self.N, inputs, outputs, stream=ops.warp_stream(self.device),
+                          device=self.wp_device)
+
+    def _name(self, b: int) -> str:
+        return f"scene {b} ({self.batch.scenes[b].name})"
+
+    def _check_health(self) -> None:
+        hv = self._t["health"].cpu().numpy().reshape(self.B, k_nbr.HEALTH_SIZE)
+        if not hv.any():
+            return
+        bad = np.nonzero(hv.any(1))[0]
+        msgs = []
+        for b in bad:
+            row, sc = hv[b], self.batch.scenes[b]
+            if row[k_nbr.HEALTH_NONFINITE]:
+                msgs.append(f"{self._name(b)}: {row[k_nbr.HEALTH_NONFINITE]} particles have "
+                            "non-finite positions (blew up; reduce dt or raise viscosity)")
+            if row[k_nbr.HEALTH_OUTSIDE]:
+                msgs.append(f"{self._name(b)}: {row[k_nbr.HEALTH_OUTSIDE]} particles left the "
+                            f"domain {sc.domain}")
+            if row[k_nbr.HEALTH_FLUID_OVERFLOW] or row[k_nbr.HEALTH_BOUNDARY_OVERFLOW]:
+                over = row[k_nbr.HEALTH_FLUID_OVERFLOW] + row[k_nbr.HEALTH_BOUNDARY_OVERFLOW]
+                msgs.append(f"{self._name(b)}: neighbour lists overflowed for {over} "
+                            "particles; raise max_neighbors / max_boundary_neighbors")
+        err = SimulationError("; ".join(msgs))
+        err.scenes = [int(b) for b in bad]
+        raise err
+
+    def _set_active(self, mask: np.ndarray) -> None:
+        self._active_host.copy_(torch.from_numpy(mask.astype(np.int32)))
+        self._t["active"].copy_(self._active_host, non_blocking=True)
+
+    def _jacobi(self, v: torch.Tensor, out: torch.Tensor, divergence: bool, g: dict,
+                warm: torch.Tensor | None) -> tuple[torch.Tensor, np.ndarray, np.ndarray,
+                                                     torch.Tensor | None]:
+        """The batched DFSPH Jacobi solve, converging per scene (see the module doc)."""
+        t, kp, kb = self._t, self.kp, self.kb
+        B, dt = self.B, self.dt
+        tol, min_it, max_it = self.tol[divergence], self.min_it[divergence], self.max_it
+        geo = [g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"], g["vol_b"]]
+        kap_in = [g["x"], None, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"],
+                  g["bcount"], g["vol_b"], g["rho_hat"], g["factor"], self.V0, self.h,
+                  self.sigma, dt]
+        ksum = None
+        accumulate = 0
+        if self.warm and not divergence:
+            ksum = t["kappa_sum"]
+            ksum.zero_()
+            accumulate = 1
+            if warm is not None:
+                kap_in[1] = v
+                _, e0 = self._op(kp.kappa, kap_in + [0], [t["kappa"], t["err"]])
+                self._op(kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
+                self._op(kb.apply_pressure, geo + [
+                    g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma, dt, t["sid"],
+                    t["all_active"], 0, v], [out, ksum])
+                v = out
+        done = np.zeros(B, bool)
+        its = np.zeros(B, np.int64)
+        errs = np.zeros(B)
+        it = 0
+        while True:
+            kap_in[1] = v
+            kappa, err_t = self._op(kp.kappa, kap_in + [int(divergence)],
+                                    [t["kappa"], t["err"]])
+            sums = torch.zeros(B, dtype=torch.float64, device=self.device).index_add_(
+                0, self.sid_long, err_t.double())
+            e = sums.cpu().numpy() / np.maximum(self.counts, 1)  # the host sync
+            live = ~done
+            if not np.isfinite(e[live]).all():
+                bad = [self._name(b) for b in np.nonzero(live & ~np.isfinite(e))[0]]
+                raise SimulationError(f"the pressure solve produced non-finite values in "
+                                      f"{', '.join(bad)}; reduce Scene.dt")
+            stop = live & (((it >= min_it) & (e <= tol)) | (it >= max_it))
+            its[stop], errs[stop] = it, e[stop]
+            done |= stop
+            if done.all():
+                break
+            if it == 0 or stop.any():
+                self._set_active(~done)
+            self._op(kb.apply_pressure, geo + [
+                g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, dt, t["sid"],
+                t["active"], accumulate, v], [out, t["kappa_sum"]])
+            v = out
+            it += 1
+        return v, its, errs, ksum
+
+    # -- the step -----------------------------------------------------------------
+    def step(self, state: BatchedState) -> BatchedState:
+        if torch.is_grad_enabled() and any(
+                u is not None and u.requires_grad
+                for u in (state.x, state.v, state.alpha, state.accel, state.kappa)):
+            raise BatchError("the batched solver has no gradients: the state requires grad; "
+                             "detach it or step the scenes alone with torchmix.step")
+        batch, t, w, D = self.batch, self._t, self._w, self.D
+        kb, kp, kf, kn = self.kb, self.kp, self.kf, self.kn
+        h, sigma, V0, dt = self.h, self.sigma, self.V0, self.dt
+        with torch.no_grad():
+            x, v, accel, alpha = t["x"], t["v"], t["accel"], t["alpha"]
+            x[:, :D] = state.x
+            v[:, :D] = state.v
+            accel[:, :D] = state.accel
+            alpha.copy_(state.alpha)
+            t["health"].zero_()
+            t["guard"].zero_()
+            xb, vb = t["xb"], t["vb"]
+            if self.body_scenes:
+                for b in self.body_scenes:
+                    sc = batch.scenes[b]
+                    r0 = batch.bstarts[b] + sc.boundary.count
+                    for body in sc.bodies:
+                        bx, bv = body.evaluate(state.t[b], self.dtype)
+                        xb[r0:r0 + body.count, :D] = bx[:, :D]
+                        vb[r0:r0 + body.count, :D] = bv[:, :D]
+                        r0 += body.count
+                t["xbf"].copy_(xb)
+                self.bgrid.build(w["xbf"], float(h), groups=w["bsid"])
+            # 1. neighbours (grouped by scene)
+            self._op(kn.to_vec3f, [x], [t["xf"]])
+            self.grid.build(w["xf"], float(h), groups=w["sid"])
+            nbr, count, bnbr, bcount = t["nbr"], t["count"], t["bnbr"], t["bcount"]
+            self._op(kb.neighbor_list, [self.grid.id, x, x, t["sid"], h, 1,
+                                        k_nbr.HEALTH_FLUID_OVERFLOW],
+                     [nbr, count, t["health"]])
+            if self.bgrid is not None:
+                self._op(kb.neighbor_list, [self.bgrid.id, x, xb, t["sid"], h, 0,
+                                            k_nbr.HEALTH_BOUNDARY_OVERFLOW],
+                         [bnbr, bcount, t["health"]])
+            else:
+                bcount.zero_()
+            geo = [x, nbr, count, xb, bnbr, bcount, t["vol_b"]]
+            # 2. mixture properties, density, DFSPH factor
+            rho0, gamma = self._op(kb.mixture_props, [alpha, t["rho_k"], t["sid"], t["mix"]],
+                                   [t["rho0"], t["gamma"]])
+            rho_hat, _ = self._op(kb.density, geo + [V0, h, sigma, t["sid"], t["lo"], t["hi"]],
+                                  [t["rho_hat"], t["health"]])
+            self._check_health()
+            (factor,) = self._op(kp.factor, geo + [rho0, gamma, V0, h, sigma], [t["factor"]])
+            g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
+                     vol_b=t["vol_b"], rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=factor)
+            # 3. divergence solve
+            t["v_div"].copy_(v)
+            v_div, it_div, err_div, _ = self._jacobi(t["v_div"], t["v_div"], True, g, None)
+            # 4. non-pressure accelerations
+            (tau,) = self._op(kb.drift_stress, [alpha, accel, rho0, t["rho_k"], t["sid"],
+                                                t["gravity"], t["Cm"], t["mix"]], [t["tau"]])
+            (v_star,) = self._op(kb.nonpressure, [
+                x, v_div, accel, nbr, count, xb, vb, bnbr, bcount, t["vol_b"], rho_hat, rho0,
+                gamma, tau, t["sid"], t["gravity"], t["nu"], t["mix"], V0, h, sigma, dt,
+            ], [t["v_star"]])
+            # 5. density solve
+            warm = state.kappa if self.warm else None
+            v_new, it_den, err_den, ksum = self._jacobi(v_star, v_star, False, g, warm)
+            # 6. advect
+            x_new, accel_new = self._op(kf.advect, [x, v, v_new, dt],
+                                        [t["x_new"], t["accel_new"]])
+            # 7. phase step
+            (alpha_new,) = self._op(kb.phase_exchange, [
+                x, alpha, accel_new, nbr, count, rho_hat, rho0, t["rho_k"], t["sid"],
+                t["gravity"], t["Cm"], t["Dm"], t["mix"], V0, h, sigma, dt,
+            ], [t["alpha_new"], t["guard"]])[:1]
+            info = [{"density_iterations": int(it_den[b]),
+                     "divergence_iterations": int(it_div[b]),
+                     "density_error": float(err_den[b]),
+                     "divergence_error": float(err_div[b])} for b in range(self.B)]
+            return BatchedState(
+                x=x_new[:, :D].clone(), v=v_new[:, :D].clone(), alpha=alpha_new.clone(),
+                accel=accel_new[:, :D].clone(), t=state.t + dt, batch=batch,
+                kappa=None if ksum is None else ksum.clone(), info=info)
+
+
+def _solver_for(batch: BatchedScene, device: torch.device, dtype: torch.dtype) -> BatchedSolver:
+    key = ("solver", str(device), dtype)
+    solver = batch._cache.get(key)
+    if solver is None:
+        solver = batch._cache[key] = BatchedSolver(batch, device, dtype)
+    return solver
+
+
+def step(state: BatchedState) -> BatchedState:
+    """Advance every scene of the batch by one time step (forward only)."""
+    return _solver_for(state.batch, state.device, state.dtype).step(state)
+
+
+def rollout(state: BatchedState, steps: int) -> BatchedState:
+    """``steps`` batched steps; returns the final BatchedState."""
+    solver = _solver_for(state.batch, state.device, state.dtype)
+    for _ in range(steps):
+        state = solver.step(state)
+    return state
