@@ -1,0 +1,164 @@
+"""The batched solver (torchmix.batch): B scenes in one step equal each scene alone."""
+
+import numpy as np
+import pytest
+import torch
+
+import torchmix as tm
+from torchmix import batch as tb
+from torchmix import scenes
+from torchmix.solver import SimulationError
+
+SP = 0.05
+
+
+def _three_2d(**kw):
+    """Three different 2D scenes sharing spacing and dt: K=2, K=3 and K=1; different
+    containers, fluids, densities, Cm, Dm, viscosity and speed scales."""
+    a = scenes.dam_break(2, densities=(1000.0, 1300.0), spacing=SP, container=(1.0, 0.6),
+                         column=(0.4, 0.4), Cm=0.001, Dm=1e-4, viscosity=0.02, **kw)
+    b = scenes.dam_break(2, densities=(800.0, 1000.0, 1500.0), spacing=SP,
+                         container=(0.8, 0.8), column=(0.45, 0.5), Cm=0.003, Dm=5e-4,
+                         viscosity=0.05, dt=a.dt, **kw)
+    c = scenes.hydrostatic_block(2, densities=(1200.0,), spacing=SP, size=(0.3, 0.35),
+                                 dt=a.dt, viscosity=0.03, **kw)
+    return [a, b, c]
+
+
+def _run_both(scs, steps, dtype):
+    batch = tb.BatchedScene.from_scenes(scs)
+    bs = batch.initial_state(dtype=dtype)
+    alone = [sc.initial_state(dtype=dtype) for sc in scs]
+    for _ in range(steps):
+        bs = tb.step(bs)
+        alone = [tm.step(s) for s in alone]
+    return bs, alone
+
+
+def _assert_same(bs, alone, tol):
+    for b, (s, o) in enumerate(zip(alone, bs.split(), strict=True)):
+        for name in ("x", "v", "alpha", "accel"):
+            d = (getattr(s, name) - getattr(o, name)).abs().max().item()
+            assert d <= tol, f"scene {b} {name} differs by {d}"
+        assert o.info["density_iterations"] == s.info["density_iterations"]
+        assert o.info["divergence_iterations"] == s.info["divergence_iterations"]
+        assert float(o.t) == pytest.approx(float(s.t))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batch_matches_alone_2d(dtype):
+    scs = _three_2d()
+    bs, alone = _run_both(scs, 25, dtype)
+    # the batched kernels evaluate the same expressions on the same neighbour lists
+    # (grouped hash grid): bitwise equal in both precisions
+    _assert_same(bs, alone, 0.0)
+    its = [s.info["density_iterations"] for s in alone]
+    assert len(set(its)) > 1  # the scenes converge after different iteration counts
+    assert bs.alpha.shape[1] == 3
+    assert bs.split()[2].alpha.shape[1] == 1
+
+
+def test_batch_padded_phases_stay_zero_and_volume_per_scene():
+    scs = _three_2d()
+    batch = tb.BatchedScene.from_scenes(scs)
+    bs = batch.initial_state(dtype=torch.float64)
+    vol0 = [s.phase_volume() for s in bs.split()]
+    bs = tb.rollout(bs, 30)
+    assert torch.isfinite(bs.alpha).all()
+    for b, sc in enumerate(scs):
+        r = batch.rows(b)
+        assert (bs.alpha[r, sc.phase_count:] == 0).all()
+    for v0, s in zip(vol0, bs.split(), strict=True):
+        rel = ((s.phase_volume() - v0).abs() / v0).max().item()
+        assert rel < 1e-9
+
+
+def test_batch_warm_start_matches_alone():
+    scs = _three_2d(warm_start=True)
+    bs, alone = _run_both(scs, 15, torch.float64)
+    _assert_same(bs, alone, 0.0)
+    for s, o in zip(alone, bs.split(), strict=True):
+        assert torch.equal(s.kappa, o.kappa)
+
+
+def test_batch_3d():
+    a = scenes.dam_break(3, densities=(1000.0, 1400.0), spacing=0.06, container=(0.5, 0.3, 0.3),
+                         column=(0.24, 0.24, 0.24), Cm=0.002, Dm=2e-4)
+    b = scenes.hydrostatic_block(3, densities=(900.0, 1100.0, 1300.0), spacing=0.06,
+                                 size=(0.24, 0.24, 0.3), dt=a.dt, Cm=0.001, viscosity=0.04)
+    bs, alone = _run_both([a, b], 8, torch.float32)
+    _assert_same(bs, alone, 0.0)
+
+
+def test_batch_with_moving_body():
+    g = scenes.gears(2, spacing=0.04, tank=(0.8, 0.5), omega=4.0)
+    d = scenes.dam_break(2, densities=(1000.0, 1200.0), spacing=0.04, container=(0.6, 0.5),
+                         column=(0.3, 0.3), dt=g.dt, Cm=0.002)
+    bs, alone = _run_both([d, g, d], 12, torch.float64)
+    _assert_same(bs, alone, 0.0)
+    assert bs.batch.scenes[0] is bs.batch.scenes[2]
+
+
+def test_batch_launches_do_not_grow_with_b(monkeypatch):
+    """One step of B scenes issues the same kernel launches whatever B (the pressure
+    iterations of the slowest scene)."""
+    import torchmix.ops as ops
+
+    scs = _three_2d()
+    counts = []
+    real = ops.launch
+
+    def counting(*a, **k):
+        counts[-1] += 1
+        return real(*a, **k)
+
+    monkeypatch.setattr(tb.ops, "launch", counting)
+    for B in (1, 4, 8):
+        batch = tb.BatchedScene.from_scenes([scs[1]] * B)
+        bs = batch.initial_state()
+        counts.append(0)
+        bs = tb.step(bs)
+    assert counts[0] == counts[1] == counts[2]
+
+
+def test_batch_errors():
+    a, b, c = _three_2d()
+    with pytest.raises(tb.BatchError, match="dt"):
+        tb.BatchedScene.from_scenes([a, b.replace(dt=a.dt / 2)])
+    with pytest.raises(tb.BatchError, match="dfsph"):
+        tb.BatchedScene.from_scenes([a, b.replace(solver="iisph")])
+    with pytest.raises(tb.BatchError, match="emitters"):
+        tb.BatchedScene.from_scenes([scenes.pouring(2, spacing=SP)])
+    batch = tb.BatchedScene.from_scenes([a, b])
+    bs = batch.initial_state()
+    x = bs.x.clone().requires_grad_(True)
+    with pytest.raises(tb.BatchError, match="gradients"):
+        tb.step(tb.BatchedState(x=x, v=bs.v, alpha=bs.alpha, accel=bs.accel, t=bs.t,
+                                batch=batch))
+
+
+def test_batch_health_names_the_scene():
+    a, b, c = _three_2d()
+    batch = tb.BatchedScene.from_scenes([a, b, c])
+    bs = batch.initial_state()
+    x = bs.x.clone()
+    r = batch.rows(1)
+    x[r.start:r.start + 3, 0] += 10.0  # three particles of scene 1 outside its domain
+    bad = tb.BatchedState(x=x, v=bs.v, alpha=bs.alpha, accel=bs.accel, t=bs.t, batch=batch)
+    with pytest.raises(SimulationError, match=r"scene 1 .*3 particles left") as err:
+        tb.step(bad)
+    assert err.value.scenes == [1]
+
+
+def test_batch_stack_of_later_states():
+    """A batch can be stacked from states that are not initial (e.g. after some steps
+    alone), and each scene's bodies/time are its own."""
+    scs = _three_2d()
+    s0 = [tm.rollout(sc.initial_state(dtype=torch.float64), k)[0]
+          for sc, k in zip(scs, (0, 3, 5), strict=True)]
+    batch = tb.BatchedScene.from_scenes(scs)
+    bs = batch.stack(s0)
+    bs = tb.rollout(bs, 5)
+    alone = [tm.rollout(s, 5)[0] for s in s0]
+    _assert_same(bs, alone, 0.0)
+    assert np.allclose(bs.t.numpy(), [float(s.t) for s in alone])
