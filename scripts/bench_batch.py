@@ -1,0 +1,78 @@
+"""CPU/GPU timing of the batched solver: ms per step and per scene-step for B tiny
+scenes, against stepping the same scenes one by one, and the kernel launches per step.
+
+    python scripts/bench_batch.py [--device cpu] [--steps 50] [--sizes 1 4 16]
+"""
+
+import argparse
+import time
+
+import torch
+
+import torchmix as tm
+import torchmix.ops as ops
+from torchmix import batch as tb
+from torchmix import scenes
+
+
+def tiny_scenes(n: int):
+    """n different tiny 2D dam breaks (K = 2 or 3, different Cm/Dm/viscosity)."""
+    base = scenes.dam_break(2, spacing=0.05, container=(1.0, 0.6), column=(0.4, 0.4))
+    out = []
+    for i in range(n):
+        dens = (1000.0, 1300.0) if i % 2 == 0 else (800.0, 1000.0, 1500.0)
+        out.append(scenes.dam_break(2, densities=dens, spacing=0.05,
+                                    container=(1.0 - 0.05 * (i % 3), 0.6),
+                                    column=(0.4, 0.4), dt=base.dt,
+                                    Cm=0.001 * (1 + i % 4), Dm=1e-4 * (1 + i % 3),
+                                    viscosity=0.02 + 0.01 * (i % 2)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16])
+    args = ap.parse_args()
+    dev = torch.device(args.device)
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
+    launches = [0]
+    real = ops.launch
+
+    def counting(*a, **k):
+        launches[0] += 1
+        return real(*a, **k)
+
+    for B in args.sizes:
+        scs = tiny_scenes(B)
+        batch = tb.BatchedScene.from_scenes(scs)
+        bs = tb.rollout(batch.initial_state(device=dev), 5)  # warm up / compile
+        sync()
+        ops.launch = counting
+        launches[0] = 0
+        t0 = time.perf_counter()
+        bs = tb.rollout(bs, args.steps)
+        sync()
+        dt_b = (time.perf_counter() - t0) / args.steps
+        ops.launch = real
+        per_step_launches = launches[0] / args.steps
+        alone = [tm.rollout(sc.initial_state(device=dev), 5)[0] for sc in scs]
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            alone = [tm.step(s) for s in alone]
+        sync()
+        dt_a = (time.perf_counter() - t0) / args.steps
+        n = batch.capacity
+        print(f"B={B:3d} N={n:6d}  batched {1e3 * dt_b:8.2f} ms/step "
+              f"{1e3 * dt_b / B:7.3f} ms/scene-step ({per_step_launches:.0f} launches/step) | "
+              f"one by one {1e3 * dt_a:8.2f} ms/step {1e3 * dt_a / B:7.3f} ms/scene-step")
+
+
+if __name__ == "__main__":
+    main()
