@@ -242,6 +242,95 @@ def simulate_into(sample: Sample, writer: tio.TrajectoryWriter, frames: int, wri
             "mean_density_iterations": float(np.mean(iters)) if iters else 0.0}
 
 
+def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
+                        write_every: int, device: str) -> list[dict[str, Any] | Exception]:
+    """:func:`simulate_into` for many samples at once, advanced together by the batched
+    solver (:mod:`torchmix.batch`; one set of kernel launches per step for all).
+
+    Each sample's frames, diagnostics and checks are those of :func:`simulate_into`
+    (the batched step equals each scene's own step). A sample that blows up (a
+    :class:`torchmix.SimulationError` naming its scene, or :class:`BlowUp` from the
+    frame check) is dropped from the batch and the others go on from the same step;
+    its entry of the returned list is the exception (its writer then holds a partial
+    trajectory: discard it), the others' entries are their diagnostics. The samples
+    must be batchable (same dim, spacing, dt; DFSPH; no emitters):
+    :class:`torchmix.batch.BatchError` otherwise.
+    """
+    from torchmix import batch as tb
+
+    n = len(samples)
+    states = []
+    for sample in samples:
+        st = sample.scene.initial_state(device=device)
+        if sample.initial_velocity is not None:
+            st = st.replace(v=torch.as_tensor(sample.initial_velocity, dtype=st.dtype,
+                                              device=st.device))
+        states.append(st)
+    vol0 = [st.phase_volume().cpu().numpy() for st in states]
+    iters: list[list[int]] = [[] for _ in range(n)]
+    results: list[Any] = [None] * n
+    alive = list(range(n))
+
+    def rebatch(sub_states: list) -> Any:
+        return tb.BatchedScene.from_scenes([samples[i].scene for i in alive]).stack(sub_states)
+
+    bs = rebatch(states)
+
+    def drop(failed: dict[int, Exception], current: list) -> Any:
+        for b, err in failed.items():
+            results[alive[b]] = err
+        keep = [b for b in range(len(alive)) if b not in failed]
+        alive[:] = [alive[b] for b in keep]
+        return rebatch([current[b] for b in keep]) if alive else None
+
+    for t in range(frames):
+        if t:
+            k = 0
+            while k < write_every and alive:
+                try:
+                    nxt = tb.step(bs)
+                except tm.SimulationError as e:
+                    bad = getattr(e, "scenes", None) or list(range(len(alive)))
+                    bs = drop({b: e for b in bad}, bs.split())
+                    continue  # the others redo this step
+                bs, k = nxt, k + 1
+                for b, i in enumerate(alive):
+                    iters[i].append(bs.info[b].get("density_iterations", 0))
+        if not alive:
+            break
+        split = bs.split()
+        failed: dict[int, Exception] = {}
+        for b, i in enumerate(alive):
+            st = split[b]
+            x = st.x.detach().cpu().numpy()
+            v = st.v.detach().cpu().numpy()
+            a = st.alpha.detach().cpu().numpy()
+            try:
+                _check_frame(x, v, a, samples[i].scene, t, None)
+            except BlowUp as e:
+                failed[b] = e
+                continue
+            act = samples[i].actuation
+            bx, bv = body_frame(samples[i], st.t)
+            extras = None if act is None else {"action": act.action[t],
+                                               "body_state": act.body_state[t]}
+            writers[i].write_frame(x, v, a, body_x=bx, body_v=bv, extras=extras,
+                                   active_count=None)
+        if failed:
+            bs = drop(failed, split)
+    if alive:
+        for b, st in enumerate(bs.split()):
+            i = alive[b]
+            vol1 = st.phase_volume().cpu().numpy()
+            used = vol0[i] > 0
+            drift = (float(np.max(np.abs(vol1[used] - vol0[i][used]) / vol0[i][used]))
+                     if used.any() else 0.0)
+            results[i] = {"phase_volume_drift": drift,
+                          "mean_density_iterations": (float(np.mean(iters[i])) if iters[i]
+                                                      else 0.0)}
+    return results
+
+
 def generate_trajectory(recipe: Recipe, out: Path, task: Task, device: str = "cpu"
                         ) -> dict[str, Any]:
     """Generate (or re-draw until it works) one trajectory into its final file.

@@ -1,5 +1,7 @@
 """The batched solver (torchmix.batch): B scenes in one step equal each scene alone."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -162,3 +164,54 @@ def test_batch_stack_of_later_states():
     alone = [tm.rollout(s, 5)[0] for s in s0]
     _assert_same(bs, alone, 0.0)
     assert np.allclose(bs.t.numpy(), [float(s.t) for s in alone])
+
+
+class _Capture:
+    def __init__(self) -> None:
+        self.frames = []
+
+    def write_frame(self, x, v, a, **kw) -> None:
+        bx = kw.get("body_x")
+        self.frames.append((x.copy(), v.copy(), a.copy(), None if bx is None else bx.copy()))
+
+
+@pytest.mark.parametrize("recipe", ["quickstart", "stir2d"])
+def test_datagen_simulate_batch_into_matches_simulate_into(recipe):
+    from datagen import generator
+    from datagen.recipe import load_recipe
+
+    r = load_recipe(recipe)
+    samples = [generator.sample_scene(r, "train", i) for i in range(3)]
+    alone = []
+    for s in samples:
+        cap = _Capture()
+        diag = generator.simulate_into(s, cap, 3, 2, "cpu")
+        alone.append((cap, diag))
+    caps = [_Capture() for _ in samples]
+    res = generator.simulate_batch_into(samples, caps, 3, 2, "cpu")
+    for (cap, diag), cb, rb in zip(alone, caps, res, strict=True):
+        assert rb == diag
+        assert len(cb.frames) == len(cap.frames) == 3
+        for fa, fb in zip(cap.frames, cb.frames, strict=True):
+            for u, w in zip(fa, fb, strict=True):
+                assert (u is None and w is None) or np.array_equal(u, w)
+
+
+def test_datagen_batch_drops_a_failing_scene():
+    from datagen import generator
+    from datagen.recipe import load_recipe
+
+    r = load_recipe("quickstart")
+    samples = [generator.sample_scene(r, "train", i) for i in range(3)]
+    bad = samples[1]
+    v = np.zeros((bad.scene.capacity, 2))
+    v[:5, 0] = 200.0  # leaves the domain within a step
+    samples[1] = dataclasses.replace(bad, initial_velocity=v)
+    caps = [_Capture() for _ in samples]
+    res = generator.simulate_batch_into(samples, caps, 3, 2, "cpu")
+    assert isinstance(res[1], Exception)
+    ok = _Capture()
+    assert res[0] == generator.simulate_into(samples[0], ok, 3, 2, "cpu")
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(ok.frames, caps[0].frames,
+                                                            strict=True))
+    assert isinstance(res[2], dict)

@@ -54,6 +54,10 @@ class BatchError(ValueError):
     """The scenes (or states) cannot be batched; the message says why."""
 
 
+# A SimulationError raised by the batched step has ``scenes``: the indices (into the
+# batch) of the scenes that failed; the other scenes' states are still good.
+
+
 def _vec3(values) -> tuple[float, float, float]:
     v = tuple(float(c) for c in values) + (0.0,) * (3 - len(values))
     return v[:3]
@@ -387,9 +391,12 @@ class BatchedSolver:
             e = sums.cpu().numpy() / np.maximum(self.counts, 1)  # the host sync
             live = ~done
             if not np.isfinite(e[live]).all():
-                bad = [self._name(b) for b in np.nonzero(live & ~np.isfinite(e))[0]]
-                raise SimulationError(f"the pressure solve produced non-finite values in "
-                                      f"{', '.join(bad)}; reduce Scene.dt")
+                bad = [int(b) for b in np.nonzero(live & ~np.isfinite(e))[0]]
+                err = SimulationError(
+                    "the pressure solve produced non-finite values in "
+                    f"{', '.join(self._name(b) for b in bad)}; reduce Scene.dt")
+                err.scenes = bad
+                raise err
             stop = live & (((it >= min_it) & (e <= tol)) | (it >= max_it))
             its[stop], errs[stop] = it, e[stop]
             done |= stop
