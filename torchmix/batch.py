@@ -317,12 +317,19 @@ class BatchedSolver:
         self.bgrid = None
         if Nb:
             self.bgrid = wp.HashGrid(*dims, device=self.wp_device)
-            self.bgrid.build(w["xbf"], float(self.h), groups=w["bsid"])
+            with self._stream_scope():
+                self.bgrid.build(w["xbf"], float(self.h), groups=w["bsid"])
 
     # -- helpers ------------------------------------------------------------------
     def _op(self, kernel, inputs, outputs) -> tuple:
         return ops.launch(kernel, self.N, inputs, outputs, stream=ops.warp_stream(self.device),
                           device=self.wp_device)
+
+    def _stream_scope(self):
+        """Warp's stream = PyTorch's current stream (the hash-grid builds run on it)."""
+        if self.device.type == "cuda":
+            return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+        return wp.ScopedDevice(self.wp_device)
 
     def _name(self, b: int) -> str:
         return f"scene {b} ({self.batch.scenes[b].name})"
@@ -421,7 +428,7 @@ class BatchedSolver:
         batch, t, w, D = self.batch, self._t, self._w, self.D
         kb, kp, kf, kn = self.kb, self.kp, self.kf, self.kn
         h, sigma, V0, dt = self.h, self.sigma, self.V0, self.dt
-        with torch.no_grad():
+        with torch.no_grad(), self._stream_scope():
             x, v, accel, alpha = t["x"], t["v"], t["accel"], t["alpha"]
             x[:, :D] = state.x
             v[:, :D] = state.v
