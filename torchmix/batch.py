@@ -389,9 +389,12 @@ class BatchedSolver:
         its = np.zeros(B, np.int64)
         errs = np.zeros(B)
         it = 0
+        self._set_active(~done)
         while True:
             kap_in[1] = v
-            kappa, err_t = self._op(kp.kappa, kap_in + [int(divergence)],
+            # converged scenes are skipped (kappa = error = 0 there)
+            kappa, err_t = self._op(kb.kappa, kap_in + [int(divergence), t["sid"],
+                                                        t["active"]],
                                     [t["kappa"], t["err"]])
             sums = torch.zeros(B, dtype=torch.float64, device=self.device).index_add_(
                 0, self.sid_long, err_t.double())
@@ -409,7 +412,7 @@ class BatchedSolver:
             done |= stop
             if done.all():
                 break
-            if it == 0 or stop.any():
+            if stop.any():
                 self._set_active(~done)
             self._op(kb.apply_pressure, geo + [
                 g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, dt, t["sid"],

@@ -132,6 +132,48 @@ def build(s):
               or xi[0] > u[0] or xi[1] > u[1] or xi[2] > u[2]):
             wp.atomic_add(health, b * HEALTH_SIZE + HEALTH_OUTSIDE, 1)
 
+    density_rate = kp.density_rate
+
+    @wp.kernel
+    def kappa(
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        xb: wp.array(dtype=V),
+        vb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        rho_hat: wp.array(dtype=s),
+        dfsph_factor: wp.array(dtype=s),
+        V0: s,
+        h: s,
+        sigma: s,
+        dt: s,
+        divergence: int,
+        sid: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
+        kappa_out: wp.array(dtype=s),
+        err_out: wp.array(dtype=s),
+    ):
+        """dfsph.kappa for the particles of active scenes; 0 (kappa and error) for the
+        others (their solve is over: nothing reads them)."""
+        i = wp.tid()
+        e = s(0.0)
+        kap = s(0.0)
+        if active[sid[i]] != 0:
+            rate = density_rate(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, V0, h,
+                                sigma)
+            if divergence == 0:
+                e = wp.max(rho_hat[i] + dt * rate - s(1.0), s(0.0))
+                kap = e * dfsph_factor[i] / (dt * dt)
+            else:
+                e = dt * wp.max(rate, s(0.0))
+                kap = e * dfsph_factor[i] / (dt * dt)
+        kappa_out[i] = kap
+        err_out[i] = e
+
     @wp.kernel
     def apply_pressure(
         x: wp.array(dtype=V),
@@ -362,7 +404,7 @@ def build(s):
             alpha_out[i, kk] = a
 
     return SimpleNamespace(neighbor_list=neighbor_list, mixture_props=mixture_props,
-                           density=density, apply_pressure=apply_pressure,
+                           density=density, kappa=kappa, apply_pressure=apply_pressure,
                            drift_stress=drift_stress, nonpressure=nonpressure,
                            phase_exchange=phase_exchange, M=M)
 
