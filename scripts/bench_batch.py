@@ -1,7 +1,7 @@
 """CPU/GPU timing of the batched solver: ms per step and per scene-step for B tiny
 scenes, against stepping the same scenes one by one, and the kernel launches per step.
 
-    python scripts/bench_batch.py [--device cpu] [--steps 50] [--sizes 1 4 16]
+    python scripts/bench_batch.py [--device cpu] [--steps 50] [--sizes 1 4 16] [--spacing 0.05]
 """
 
 import argparse
@@ -15,13 +15,14 @@ from torchmix import batch as tb
 from torchmix import scenes
 
 
-def tiny_scenes(n: int):
-    """n different tiny 2D dam breaks (K = 2 or 3, different Cm/Dm/viscosity)."""
-    base = scenes.dam_break(2, spacing=0.05, container=(1.0, 0.6), column=(0.4, 0.4))
+def tiny_scenes(n: int, spacing: float = 0.05):
+    """n different small 2D dam breaks (K = 2 or 3, different Cm/Dm/viscosity); 64-90
+    particles each at spacing 0.05 m, ~1.6k at 0.01 m (mix2d's spacing)."""
+    base = scenes.dam_break(2, spacing=spacing, container=(1.0, 0.6), column=(0.4, 0.4))
     out = []
     for i in range(n):
         dens = (1000.0, 1300.0) if i % 2 == 0 else (800.0, 1000.0, 1500.0)
-        out.append(scenes.dam_break(2, densities=dens, spacing=0.05,
+        out.append(scenes.dam_break(2, densities=dens, spacing=spacing,
                                     container=(1.0 - 0.05 * (i % 3), 0.6),
                                     column=(0.4, 0.4), dt=base.dt,
                                     Cm=0.001 * (1 + i % 4), Dm=1e-4 * (1 + i % 3),
@@ -34,8 +35,11 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--spacing", type=float, default=0.05, help="particle spacing [m]")
     args = ap.parse_args()
     dev = torch.device(args.device)
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU (Warp, 1 thread)"
+    print(f"batched vs one by one on {name}, spacing {args.spacing} m, {args.steps} steps")
 
     def sync():
         if dev.type == "cuda":
@@ -49,7 +53,7 @@ def main() -> None:
         return real(*a, **k)
 
     for B in args.sizes:
-        scs = tiny_scenes(B)
+        scs = tiny_scenes(B, args.spacing)
         batch = tb.BatchedScene.from_scenes(scs)
         bs = tb.rollout(batch.initial_state(device=dev), 5)  # warm up / compile
         sync()

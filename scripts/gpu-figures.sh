@@ -4,6 +4,7 @@
 #   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
 #
 # Sections: tests bench grad reproduce datagen gns-data gns-train gns-eval
+# (datagen starts with scripts/bench_batch.py: batched scenes vs one at a time)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
@@ -59,6 +60,9 @@ sec_grad() { step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 
 sec_reproduce() { step 400 $PY -m torchmix.reproduce --device "$DEVICE" --out "$OUT/reproduction"; }
 
 sec_datagen() {
+  # the batched solver against one scene at a time, at mix2d's spacing (~1.6k particles)
+  step 200 $PY scripts/bench_batch.py --device "$DEVICE" --spacing 0.01 --steps 100 \
+    --sizes 1 8 32 128
   # throughput per GPU: workers 1 / 4 / 8 on small mix2d subsets, then mix3d
   local w n
   for w in 1 4 8; do
