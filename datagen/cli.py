@@ -24,6 +24,7 @@ examples:
   torchmix generate datasets/quickstart.toml --out data/quickstart
   torchmix generate quickstart --set splits.train=4 --set simulation.frames=10
   torchmix generate mix2d --device cuda --workers 8          # 8 workers over all GPUs
+  torchmix generate mix2d --device cuda --batch 16           # 16 scenes per step launch
   torchmix generate mix2d --shard 3/16                       # one of 16 scheduler jobs
   torchmix generate mix2d --executor ray --ray-address auto  # on a Ray cluster
 
@@ -57,6 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, spread round-robin over the devices; more than "
                         "one per GPU runs small scenes concurrently (default: one per device)")
+    p.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="each worker advances N scenes together with the batched solver "
+                        "(torchmix.batch: one set of kernel launches per step for all N); "
+                        "helps with many small scenes on a GPU, where a step is launch "
+                        "bound (on a CPU it gains little or is slower). The dataset is "
+                        "identical to --batch 1 (default). Scenes the batch cannot take "
+                        "(emitters, e.g. pouring) run alone; a blown-up scene is re-drawn "
+                        "alone")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local processes (default) or Ray tasks (one per shard; needs the "
                         "ray extra)")
@@ -159,6 +168,8 @@ def _main(argv: list[str] | None) -> int:
         workers = args.workers if args.workers is not None else len(devices)
         if workers < 1:
             raise RecipeError("--workers must be >= 1")
+        if args.batch < 1:
+            raise RecipeError("--batch must be >= 1")
     except RecipeError as e:
         print(f"torchmix generate: {e}", file=sys.stderr)
         return 2
@@ -183,10 +194,10 @@ def _main(argv: list[str] | None) -> int:
                     gpt = 0.25 if devices[0].startswith("cuda") else 0.0
                 recs, fails = executors.run_ray(
                     recipe, out, tasks, shard, shards, args.ray_address,
-                    args.ray_tasks or 4 * workers, gpt, progress)
+                    args.ray_tasks or 4 * workers, gpt, progress, batch=args.batch)
             else:
                 recs, fails = executors.run_local(recipe, out, tasks, devices, workers,
-                                                  progress)
+                                                  progress, batch=args.batch)
         except KeyboardInterrupt:
             bar.close()
             print("interrupted: re-run the same command to resume", file=sys.stderr)

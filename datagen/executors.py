@@ -23,6 +23,7 @@ from .generator import (
     GenerationError,
     Task,
     done,
+    generate_group,
     generate_shard,
     generate_trajectory,
     remove_task_temps,
@@ -82,11 +83,35 @@ def _run_in_worker(out: str, split: str, index: int) -> dict[str, Any]:
                                _WORKER["device"])
 
 
+def _run_group_in_worker(out: str, tasks: list[tuple[str, int]]
+                         ) -> list[dict[str, Any] | GenerationError]:
+    return generate_group(_WORKER["recipe"], Path(out), [Task(s, i) for s, i in tasks],
+                          _WORKER["device"])
+
+
+def _groups(tasks: list[Task], batch: int) -> list[list[Task]]:
+    return [tasks[j:j + batch] for j in range(0, len(tasks), batch)]
+
+
+def _collect(res: list, recs: list[dict], fails: list[str], progress: Progress | None) -> None:
+    for r in res:
+        if isinstance(r, GenerationError):
+            log.error("%s", r)
+            fails.append(str(r))
+            continue
+        recs.append(r)
+        if progress:
+            progress(r)
+
+
 def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], workers: int,
-              progress: Progress | None = None) -> tuple[list[dict], list[str]]:
+              progress: Progress | None = None, batch: int = 1
+              ) -> tuple[list[dict], list[str]]:
     """Generate ``tasks`` with ``workers`` processes spread round-robin over ``devices``
     (several workers per GPU keep a GPU busy with small scenes). ``workers == 1`` runs
-    in this process. Returns (records, failure messages)."""
+    in this process. ``batch`` > 1: each worker takes its tasks in groups of ``batch``
+    and advances them together (:func:`~datagen.generator.generate_group`; same files).
+    Returns (records, failure messages)."""
     todo = [t for t in tasks if not done(out, t)]
     remove_task_temps(out, todo)
     recs: list[dict] = []
@@ -97,6 +122,10 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
         dev = devices[0]
         if torch.device(dev).type == "cuda":
             torch.cuda.set_device(torch.device(dev))
+        if batch > 1:
+            for group in _groups(todo, batch):
+                _collect(generate_group(recipe, out, group, dev), recs, fails, progress)
+            return recs, fails
         for task in todo:
             try:
                 recs.append(generate_trajectory(recipe, out, task, dev))
@@ -113,6 +142,15 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
         queue.put(devices[w % len(devices)])
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(queue, recipe.to_dict(), recipe.source)) as pool:
+        if batch > 1:
+            pending = {pool.submit(_run_group_in_worker, str(out),
+                                   [(t.split, t.index) for t in g])
+                       for g in _groups(todo, batch)}
+            while pending:
+                fin, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in fin:
+                    _collect(f.result(), recs, fails, progress)
+            return recs, fails
         futs = {pool.submit(_run_in_worker, str(out), t.split, t.index): t for t in todo}
         pending = set(futs)
         while pending:
@@ -132,21 +170,24 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
 # ---------------------------------------------------------------------------------
 # Ray: one task per shard, retried on failure (safe: finished files are skipped)
 # ---------------------------------------------------------------------------------
-def _ray_shard(recipe_dict: dict, source: str, out: str, shard: int, shards: int
-               ) -> list[dict]:
+def _ray_shard(recipe_dict: dict, source: str, out: str, shard: int, shards: int,
+               batch: int = 1) -> list[dict]:
     import ray
 
     device = "cuda" if ray.get_gpu_ids() else "cpu"
     torch.set_num_threads(1)
-    return generate_shard(recipe_dict, source, out, shard, shards, device)
+    return generate_shard(recipe_dict, source, out, shard, shards, device, batch)
 
 
 def run_ray(recipe: Recipe, out: Path, tasks: list[Task], shard: int, shards: int,
             address: str | None, ray_tasks: int, gpus_per_task: float,
-            progress: Progress | None = None) -> tuple[list[dict], list[str]]:
+            progress: Progress | None = None, batch: int = 1
+            ) -> tuple[list[dict], list[str]]:
     """Run this process's shard as ``ray_tasks`` Ray tasks (sub-shards), each retried up
     to 3 times. ``address`` None starts a local Ray instance. Progress is followed on
-    the file system (the output folder must be shared by the cluster's nodes)."""
+    the file system (the output folder must be shared by the cluster's nodes).
+    ``batch`` > 1: each task takes its trajectories in groups of ``batch`` (as
+    :func:`run_local`)."""
     try:
         import ray
     except ImportError as e:
@@ -163,7 +204,7 @@ def run_ray(recipe: Recipe, out: Path, tasks: list[Task], shard: int, shards: in
                         retry_exceptions=True)(_ray_shard)
     m = max(1, min(ray_tasks, len(tasks)))
     refs = [remote.remote(recipe.to_dict(), recipe.source, str(out), shard + shards * j,
-                          shards * m) for j in range(m)]
+                          shards * m, batch) for j in range(m)]
     recs: list[dict] = []
     fails: list[str] = []
     seen = {t for t in tasks if done(out, t)}

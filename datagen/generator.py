@@ -16,6 +16,7 @@ dataset folder without ``metadata.json`` is never mistaken for a complete one.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -331,80 +332,243 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
     return results
 
 
-def generate_trajectory(recipe: Recipe, out: Path, task: Task, device: str = "cpu"
-                        ) -> dict[str, Any]:
+def _counts(sample: Sample) -> tuple[int, int]:
+    """(stored moving-body particles, emitted rows) of a sample."""
+    sc = sample.scene
+    nb = 0 if sample.body_store is None or not sc.bodies else len(sample.body_store)
+    ne = sc.capacity - sc.particle_count if sc.emitters else 0
+    return nb, ne
+
+
+def _open_writer(recipe: Recipe, out: Path, task: Task, sample: Sample, seed: int,
+                 attempt: int, rejections: list[dict]) -> tio.TrajectoryWriter:
+    """The temp-file writer of one drawn trajectory, with its attributes (committed by
+    :meth:`~torchmix.io.TrajectoryWriter.commit` once every frame is written)."""
+    sim, outcfg = recipe.simulation, recipe.output
+    sc = sample.scene
+    attrs = {
+        "family": sc.name, "seed": seed, "attempt": attempt,
+        "solver": sc.solver, "mixture": sc.mixture,
+        "densities": np.asarray(sc.densities), "Cm": sc.Cm, "Dm": sc.Dm,
+        "viscosity": sc.viscosity, "spacing": sc.spacing, "dt": sc.dt,
+        "write_every": sim["write_every"], "gravity": np.asarray(sc.gravity),
+        "support_radius": sc.h, "rest_volume": sc.rest_volume,
+        "domain": json.dumps([list(sc.domain[0]), list(sc.domain[1])]),
+        "params": json.dumps(tio.format._jsonable(sample.params), sort_keys=True),
+        "rejected_seeds": json.dumps([r["seed"] for r in rejections]),
+        "torchmix_version": tm.__version__,
+    }
+    nb, ne = _counts(sample)
+    per_frame = None
+    act = sample.actuation
+    if act is not None:
+        per_frame = {"action": act.action.shape[1], "body_state": act.body_state.shape[1]}
+        attrs.update(task=act.task, action_names=json.dumps(act.action_names),
+                     body_state_names=json.dumps(act.state_names))
+    return tio.TrajectoryWriter(
+        tio.trajectory_path(out, task.split, task.index), task.key, sim["frames"],
+        sc.particle_count + ne, sample.wall_x, sc.phase_count, attrs,
+        compression=outcfg["compression"], compression_level=outcfg["compression_level"],
+        body_count=nb, per_frame=per_frame, emitted_count=ne,
+        park_position=np.asarray(sc.domain[0], np.float64) if ne else None,
+    )
+
+
+def _reject(out: Path, task: Task, attempt: int, seed: int, sample: Sample, err: Exception,
+            rejections: list[dict]) -> None:
+    """Log a blown-up draw (``rejections.jsonl`` and a warning) and append it to
+    ``rejections``."""
+    name = sample.scene.name
+    rej = {"split": task.split, "index": task.index, "attempt": attempt, "seed": seed,
+           "family": name, "error": f"{type(err).__name__}: {err}"}
+    rejections.append(rej)
+    log.warning("%s/%s attempt %d (seed %d, %s) blew up: %s; re-drawing",
+                task.split, task.key, attempt, seed, name, err)
+    _append_jsonl(out / LOG_DIR / "rejections.jsonl", rej)
+
+
+def _record(recipe: Recipe, out: Path, task: Task, sample: Sample, seed: int, attempt: int,
+            seconds: float, device: str, rejections: list[dict], diag: dict[str, Any]
+            ) -> dict[str, Any]:
+    """The log record of a committed trajectory (appended to ``trajectories.jsonl``)."""
+    sim, sc = recipe.simulation, sample.scene
+    nb, ne = _counts(sample)
+    final = tio.trajectory_path(out, task.split, task.index)
+    rec = {"split": task.split, "key": task.key, "seed": seed, "attempt": attempt,
+           "family": sc.name, "fluid_count": sc.particle_count + ne, "emitted_count": ne,
+           "wall_count": int(len(sample.wall_x)) + nb, "body_count": nb,
+           "phase_count": sc.phase_count,
+           "steps": (sim["frames"] - 1) * sim["write_every"], "frames": sim["frames"],
+           "seconds": seconds, "bytes": final.stat().st_size,
+           "device": str(device), "rejections": len(rejections), **diag}
+    _append_jsonl(out / LOG_DIR / "trajectories.jsonl", rec)
+    return rec
+
+
+def _give_up(recipe: Recipe, task: Task, rejections: list[dict]) -> GenerationError:
+    return GenerationError(
+        f"{task.split}/{task.key}: all {recipe.simulation['max_attempts']} draws blew up "
+        f"(last: {rejections[-1]['error']}); reduce simulation.dt, raise the viscosity "
+        "range or narrow the family's parameter ranges"
+    )
+
+
+def generate_trajectory(recipe: Recipe, out: Path, task: Task, device: str = "cpu",
+                        first_attempt: int = 0, rejections: list[dict] | None = None,
+                        seconds: float = 0.0) -> dict[str, Any]:
     """Generate (or re-draw until it works) one trajectory into its final file.
 
     Returns a record (key, seed, attempt, counts, timings, rejections) for the log.
+    ``first_attempt``, ``rejections`` and ``seconds`` continue a trajectory whose
+    earlier draws were rejected elsewhere (:func:`generate_group`): the attempts start
+    at ``first_attempt``, ``rejections`` are those draws' records (already logged) and
+    ``seconds`` the time they took.
     """
-    sim, outcfg = recipe.simulation, recipe.output
-    final = tio.trajectory_path(out, task.split, task.index)
-    rejections = []
-    t0 = time.perf_counter()
-    for attempt in range(sim["max_attempts"]):
+    sim = recipe.simulation
+    rejections = [] if rejections is None else list(rejections)
+    t0 = time.perf_counter() - seconds
+    for attempt in range(first_attempt, sim["max_attempts"]):
         seed = trajectory_seed(recipe.seed, task.split, task.index, attempt)
         sample = draw_checked(recipe, seed, f"{task.split}/{task.key}")
-        sc = sample.scene
-        attrs = {
-            "family": sc.name, "seed": seed, "attempt": attempt,
-            "solver": sc.solver, "mixture": sc.mixture,
-            "densities": np.asarray(sc.densities), "Cm": sc.Cm, "Dm": sc.Dm,
-            "viscosity": sc.viscosity, "spacing": sc.spacing, "dt": sc.dt,
-            "write_every": sim["write_every"], "gravity": np.asarray(sc.gravity),
-            "support_radius": sc.h, "rest_volume": sc.rest_volume,
-            "domain": json.dumps([list(sc.domain[0]), list(sc.domain[1])]),
-            "params": json.dumps(tio.format._jsonable(sample.params), sort_keys=True),
-            "rejected_seeds": json.dumps([r["seed"] for r in rejections]),
-            "torchmix_version": tm.__version__,
-        }
-        nb = 0 if sample.body_store is None or not sc.bodies else len(sample.body_store)
-        per_frame = None
-        act = sample.actuation
-        if act is not None:
-            per_frame = {"action": act.action.shape[1], "body_state": act.body_state.shape[1]}
-            attrs.update(task=act.task, action_names=json.dumps(act.action_names),
-                         body_state_names=json.dumps(act.state_names))
-        ne = sc.capacity - sc.particle_count if sc.emitters else 0
-        writer = tio.TrajectoryWriter(
-            final, task.key, sim["frames"], sc.particle_count + ne, sample.wall_x,
-            sc.phase_count, attrs, compression=outcfg["compression"],
-            compression_level=outcfg["compression_level"], body_count=nb,
-            per_frame=per_frame, emitted_count=ne,
-            park_position=np.asarray(sc.domain[0], np.float64) if ne else None,
-        )
+        writer = _open_writer(recipe, out, task, sample, seed, attempt, rejections)
         try:
             with writer:
                 diag = simulate_into(sample, writer, sim["frames"], sim["write_every"], device)
                 writer.attrs.update(diag)
                 writer.commit()
         except (tm.SimulationError, tm.StateError, BlowUp) as e:
-            rej = {"split": task.split, "index": task.index, "attempt": attempt, "seed": seed,
-                   "family": sc.name, "error": f"{type(e).__name__}: {e}"}
-            rejections.append(rej)
-            log.warning("%s/%s attempt %d (seed %d, %s) blew up: %s; re-drawing",
-                        task.split, task.key, attempt, seed, sc.name, e)
-            _append_jsonl(out / LOG_DIR / "rejections.jsonl", rej)
+            _reject(out, task, attempt, seed, sample, e, rejections)
             continue
-        rec = {"split": task.split, "key": task.key, "seed": seed, "attempt": attempt,
-               "family": sc.name, "fluid_count": sc.particle_count + ne, "emitted_count": ne,
-               "wall_count": int(len(sample.wall_x)) + nb, "body_count": nb,
-               "phase_count": sc.phase_count,
-               "steps": (sim["frames"] - 1) * sim["write_every"], "frames": sim["frames"],
-               "seconds": time.perf_counter() - t0, "bytes": final.stat().st_size,
-               "device": str(device), "rejections": len(rejections), **diag}
-        _append_jsonl(out / LOG_DIR / "trajectories.jsonl", rec)
-        return rec
-    raise GenerationError(
-        f"{task.split}/{task.key}: all {sim['max_attempts']} draws blew up (last: "
-        f"{rejections[-1]['error']}); reduce simulation.dt, raise the viscosity range or "
-        "narrow the family's parameter ranges"
-    )
+        return _record(recipe, out, task, sample, seed, attempt, time.perf_counter() - t0,
+                       device, rejections, diag)
+    raise _give_up(recipe, task, rejections)
+
+
+def _batch_groups(samples: list[Sample]) -> tuple[list[list[int]], list[int]]:
+    """Split samples into batchable groups (:class:`torchmix.batch.BatchedScene`) and the
+    rest: (groups of >= 2 indices, indices to run alone). Emitter scenes and scenes that
+    no group (nor a batch of their own) accepts (:class:`torchmix.batch.BatchError`)
+    run alone; so do groups of one (a batch of one gains nothing)."""
+    from torchmix import batch as tb
+
+    groups: list[list[int]] = []
+    alone: list[int] = []
+    for i, s in enumerate(samples):
+        if s.scene.emitters:
+            alone.append(i)
+            continue
+        for g in groups:
+            try:
+                tb.BatchedScene.from_scenes([samples[j].scene for j in (*g, i)])
+            except tb.BatchError:
+                continue
+            g.append(i)
+            break
+        else:
+            try:
+                tb.BatchedScene.from_scenes([s.scene])
+            except tb.BatchError as e:
+                log.info("%s runs alone: %s", s.scene.name, e)
+                alone.append(i)
+                continue
+            groups.append([i])
+    alone += [g[0] for g in groups if len(g) == 1]
+    return [g for g in groups if len(g) > 1], sorted(alone)
+
+
+def generate_group(recipe: Recipe, out: Path, tasks: list[Task], device: str = "cpu"
+                   ) -> list[dict[str, Any] | GenerationError]:
+    """:func:`generate_trajectory` for several tasks, the batchable ones advanced together
+    by the batched solver (:func:`simulate_batch_into`); the files, attributes and log
+    records are those :func:`generate_trajectory` writes (the batched step equals each
+    scene's own step).
+
+    Each task's first draw (attempt 0) is made here; emitter scenes and scenes the
+    batch cannot take run alone through :func:`generate_trajectory`. A batched draw that
+    blows up is logged as a rejection and re-drawn (attempt + 1 onwards) through
+    :func:`generate_trajectory`. Returns, per task, its record or its
+    :class:`GenerationError` (all draws blew up); the other tasks go on. A record's
+    ``seconds`` is its share of its batch's wall time (plus its re-draws).
+    """
+    from torchmix import batch as tb
+
+    sim = recipe.simulation
+    results: list[Any] = [None] * len(tasks)
+
+    def alone(k: int, first: int = 0, rejections: list[dict] | None = None,
+              seconds: float = 0.0) -> None:
+        try:
+            results[k] = generate_trajectory(recipe, out, tasks[k], device, first,
+                                             rejections, seconds)
+        except GenerationError as e:
+            results[k] = e
+
+    seeds = [trajectory_seed(recipe.seed, t.split, t.index, 0) for t in tasks]
+    samples = [draw_checked(recipe, sd, f"{t.split}/{t.key}")
+               for sd, t in zip(seeds, tasks, strict=True)]
+    groups, single = _batch_groups(samples)
+    for g in groups:
+        t0 = time.perf_counter()
+        with contextlib.ExitStack() as stack:  # an unfinished writer deletes its temp file
+            writers = [stack.enter_context(_open_writer(recipe, out, tasks[k], samples[k],
+                                                        seeds[k], 0, []))
+                       for k in g]
+            try:
+                res = simulate_batch_into([samples[k] for k in g], writers, sim["frames"],
+                                          sim["write_every"], device)
+            except (tb.BatchError, tm.SimulationError, tm.StateError, BlowUp) as e:
+                # not attributable to one scene: run each alone, from its first draw
+                log.warning("batch of %d failed (%s: %s); running its scenes alone",
+                            len(g), type(e).__name__, e)
+                res = None
+            if res is not None:
+                for w, r in zip(writers, res, strict=True):
+                    if isinstance(r, dict):
+                        w.attrs.update(r)
+                        w.commit()
+        share = (time.perf_counter() - t0) / len(g)
+        if res is None:
+            single += g
+            continue
+        for k, r in zip(g, res, strict=True):
+            if isinstance(r, dict):
+                results[k] = _record(recipe, out, tasks[k], samples[k], seeds[k], 0, share,
+                                     device, [], r)
+            else:
+                rejections: list[dict] = []
+                _reject(out, tasks[k], 0, seeds[k], samples[k], r, rejections)
+                if sim["max_attempts"] > 1:
+                    alone(k, 1, rejections, share)
+                else:
+                    results[k] = _give_up(recipe, tasks[k], rejections)
+    for k in sorted(single):
+        alone(k)
+    return results
 
 
 def generate_tasks(recipe: Recipe, out: Path, tasks: Iterable[Task], device: str = "cpu",
-                   progress=None) -> list[dict[str, Any]]:
-    """Generate the tasks one after the other in this process (skipping finished ones)."""
+                   progress=None, batch: int = 1) -> list[dict[str, Any]]:
+    """Generate the tasks one after the other in this process (skipping finished ones).
+
+    ``batch`` > 1: in groups of ``batch`` tasks through :func:`generate_group` (same
+    files); a task whose draws all blow up raises its :class:`GenerationError` once its
+    group is done.
+    """
     recs = []
+    if batch > 1:
+        todo = [t for t in tasks if not done(out, t)]
+        for j in range(0, len(todo), batch):
+            res = generate_group(recipe, out, todo[j:j + batch], device)
+            for r in res:
+                if isinstance(r, GenerationError):
+                    continue
+                recs.append(r)
+                if progress is not None:
+                    progress(r)
+            for r in res:
+                if isinstance(r, GenerationError):
+                    raise r
+        return recs
     for task in tasks:
         if done(out, task):
             continue
@@ -415,14 +579,15 @@ def generate_tasks(recipe: Recipe, out: Path, tasks: Iterable[Task], device: str
 
 
 def generate_shard(recipe_dict: dict, source: str, out: str, shard: int, shards: int,
-                   device: str = "cpu") -> list[dict[str, Any]]:
+                   device: str = "cpu", batch: int = 1) -> list[dict[str, Any]]:
     """Generate shard ``shard``/``shards`` (retry-safe: finished trajectories are skipped,
-    temp files of this shard's unfinished trajectories are removed first)."""
+    temp files of this shard's unfinished trajectories are removed first); ``batch``: as
+    in :func:`generate_tasks`."""
     recipe = check_recipe(recipe_dict, source=source)
     outp = Path(out)
     tasks = shard_tasks(plan(recipe), shard, shards)
     remove_task_temps(outp, tasks)
-    return generate_tasks(recipe, outp, tasks, device)
+    return generate_tasks(recipe, outp, tasks, device, batch=batch)
 
 
 def remove_task_temps(out: Path, tasks: Iterable[Task]) -> int:
