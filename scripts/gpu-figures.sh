@@ -70,6 +70,11 @@ sec_datagen() {
     step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w$w" --device "$DEVICE" --workers $w \
       --no-previews --set splits.train=$n --set splits.valid=1 --set splits.test=1
   done
+  # the batched solver in the generator: 1 and 4 workers, each advancing 32 scenes at once
+  step 300 $PY -m datagen mix2d --out "$OUT/mix2d-b32-w1" --device "$DEVICE" --workers 1 \
+    --batch 32 --no-previews --set splits.train=62 --set splits.valid=1 --set splits.test=1
+  step 300 $PY -m datagen mix2d --out "$OUT/mix2d-b32-w4" --device "$DEVICE" --workers 4 \
+    --batch 32 --no-previews --set splits.train=126 --set splits.valid=1 --set splits.test=1
   if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control >/dev/null; then
     nvidia-cuda-mps-control -d && echo "### MPS daemon started"
     step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w8-mps" --device "$DEVICE" --workers 8 \
