@@ -124,18 +124,12 @@ def conservation(device: torch.device, steps: int, n: int) -> None:
         sys.stdout.flush()
 
 
-def stiffest_wcsph(scene):
-    """The WCSPH scene with the stiffest equation of state its dt allows (as the
-    reproduction report runs it)."""
-    from .reproduce import stiffest_wcsph as stiffest
-
-    return stiffest(scene)
-
-
 def paper(device: torch.device, warmup: int, steps: int) -> None:
     """The paper's 3D dam break (Fig. 4 setting, ~203k particles): ours with IISPH and
     DFSPH at dt 1 ms, and the previous work (Ren et al. 2014, WCSPH, dt 0.2 ms) measured
     in the same run as the peer, next to the paper's 6.7 s per frame on a GTX 1080."""
+    from .reproduce import stiffest_wcsph  # (reproduce imports this module)
+
     def sc(**kw):
         return scenes.dam_break(dim=3, spacing=0.01, container=(1.6, 0.67, 0.6),
                                 column=(0.56, 0.6, 0.6), Cm=0.005, Dm=0.001, **kw)

@@ -42,6 +42,7 @@ Under ``torch.compile`` a step runs with graph breaks around each launch.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -111,13 +112,9 @@ def warp_stream(device: torch.device):
     return ws
 
 
-_CPU = []
-
-
+@functools.cache
 def _cpu_device():
-    if not _CPU:
-        _CPU.append(wp.get_device("cpu"))
-    return _CPU[0]
+    return wp.get_device("cpu")
 
 
 # Recorded launches of the fast path (``wp.launch(record_cmd=True)``), replayed while
