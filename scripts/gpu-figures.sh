@@ -3,12 +3,13 @@
 #
 #   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
 #
-# Sections: tests bench grad reproduce datagen gns-data gns-train gns-eval
+# Sections: tests bench cache grad table reproduce datagen gns-data gns-train gns-eval
 # (datagen starts with scripts/bench_batch.py: batched scenes vs one at a time)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
-# (default "train=96 valid=8 test=8"), GNS_SET (more overrides), TRAIN_MINUTES (default 15), MPS=1 (start the CUDA
+# (default "train=96 valid=8 test=8"), GNS_SET (more overrides), GNS_GEN (generator options;
+# default "--workers 2 --batch 32"), TRAIN_MINUTES (default 15), MPS=1 (start the CUDA
 # MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control exists).
 # Run from the project root with torchmix importable (pip install -e ., or PYTHONPATH).
 set -u
@@ -45,14 +46,26 @@ splits() {
 
 sec_tests() { step 300 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rA; }
 
+# the paper's 203k-particle dam break against its GTX 1080 figure, and the long
+# conservation run (with one 3D 100k row of the size table)
 sec_bench() {
-  step 300 $PY -m torchmix.bench --device "$DEVICE" --paper --conservation 10000 \
-    --conservation-n 2000
+  step 240 $PY -m torchmix.bench --device "$DEVICE" --dims 3 --sizes 100000 --paper \
+    --conservation 10000 --conservation-n 2000
+}
+
+# the launch replay of torchmix.ops off, then on: small scenes, where launches dominate
+sec_cache() {
+  step 90 env TORCHMIX_LAUNCH_CACHE=0 $PY -m torchmix.bench --device "$DEVICE" --dims 2 \
+    --sizes 10000 --warmup 100 --steps 300
+  step 90 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 10000 --warmup 100 \
+    --steps 300
+}
+
+# the whole size table (10k-2M, 2D and 3D), and with DFSPH warm start
+sec_table() {
+  step 300 $PY -m torchmix.bench --device "$DEVICE"
   step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
     --warm-start
-  # the launch replay of torchmix.ops off: the peer of the small-scene rows above
-  step 200 env TORCHMIX_LAUNCH_CACHE=0 $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 \
-    --sizes 10000 100000
 }
 
 sec_grad() { step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 10000 --grad; }
@@ -61,33 +74,33 @@ sec_reproduce() { step 400 $PY -m torchmix.reproduce --device "$DEVICE" --out "$
 
 sec_datagen() {
   # the batched solver against one scene at a time, at mix2d's spacing (~1.6k particles)
-  step 200 $PY scripts/bench_batch.py --device "$DEVICE" --spacing 0.01 --steps 100 \
+  step 150 $PY scripts/bench_batch.py --device "$DEVICE" --spacing 0.01 --steps 100 \
     --sizes 1 8 32 128
-  # throughput per GPU: workers 1 / 4 / 8 on small mix2d subsets, then mix3d
-  local w n
-  for w in 1 4 8; do
-    n=$(( 2 * w ))
-    step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w$w" --device "$DEVICE" --workers $w \
-      --no-previews --set splits.train=$n --set splits.valid=1 --set splits.test=1
-  done
-  # the batched solver in the generator: 1 and 4 workers, each advancing 32 scenes at once
-  step 300 $PY -m datagen mix2d --out "$OUT/mix2d-b32-w1" --device "$DEVICE" --workers 1 \
-    --batch 32 --no-previews --set splits.train=62 --set splits.valid=1 --set splits.test=1
-  step 300 $PY -m datagen mix2d --out "$OUT/mix2d-b32-w4" --device "$DEVICE" --workers 4 \
-    --batch 32 --no-previews --set splits.train=126 --set splits.valid=1 --set splits.test=1
+  # concurrent workers, unbatched: 1 and 8 processes on the GPU
+  step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 \
+    --no-previews --set splits.train=2 --set splits.valid=0 --set splits.test=0
+  step 180 $PY -m datagen mix2d --out "$OUT/mix2d-w8" --device "$DEVICE" --workers 8 \
+    --no-previews --set splits.train=16 --set splits.valid=0 --set splits.test=0
   if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control >/dev/null; then
     nvidia-cuda-mps-control -d && echo "### MPS daemon started"
     step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w8-mps" --device "$DEVICE" --workers 8 \
-      --no-previews --set splits.train=16 --set splits.valid=1 --set splits.test=1
+      --no-previews --set splits.train=16 --set splits.valid=0 --set splits.test=0
     echo quit | nvidia-cuda-mps-control
   fi
-  step 200 $PY -m datagen mix3d --out "$OUT/mix3d-w8" --device "$DEVICE" --workers 8 \
-    --no-previews --set splits.train=14 --set splits.valid=1 --set splits.test=1
+  step 150 $PY -m datagen mix3d --out "$OUT/mix3d-w8" --device "$DEVICE" --workers 8 \
+    --no-previews --set splits.train=8 --set splits.valid=0 --set splits.test=0
 }
 
+# the GNS subset, made by the batched generator (GNS_GEN; default 2 workers each
+# advancing 32 scenes at once): it is also the batched generator's throughput figure.
+# If that fails, the rest is made one scene per worker (the run resumes).
 sec_gns-data() {
-  # shellcheck disable=SC2046
-  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 $(splits)
+  # shellcheck disable=SC2046,SC2086
+  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" ${GNS_GEN:---workers 2 --batch 32} $(splits)
+  if ! $PY -m torchmix.io validate "$GNS_DATA" >/dev/null 2>&1; then
+    # shellcheck disable=SC2046
+    step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 $(splits)
+  fi
   $PY -m torchmix.io validate "$GNS_DATA" | tail -3
 }
 
@@ -116,7 +129,7 @@ sec_gns-eval() {
     --device "$DEVICE" --trajectories 4
 }
 
-ALL="tests bench grad reproduce datagen gns-data gns-train gns-eval"
+ALL="tests bench cache grad table reproduce datagen gns-data gns-train gns-eval"
 [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { sed -n 2,13p "$0"; exit 0; }
 nvidia-smi -L 2>/dev/null
 for s in ${@:-$ALL}; do

@@ -65,3 +65,24 @@ def test_cuda_train_device_gets_an_index():
     for spec in ("cuda", "auto"):
         dev = _device(spec, 0, 1)
         assert dev.type == "cuda" and dev.index == torch.cuda.current_device()
+
+
+@requires_cuda
+def test_cuda_batch_matches_alone():
+    """The batched solver on the GPU: each scene of a batch as if stepped alone on the
+    GPU (float64; the same kernels on the same neighbour lists)."""
+    from test_batch import _three_2d
+
+    from torchmix import batch as tb
+
+    scs = _three_2d()
+    bs = tb.BatchedScene.from_scenes(scs).initial_state(device="cuda", dtype=torch.float64)
+    alone = [sc.initial_state(device="cuda", dtype=torch.float64) for sc in scs]
+    for _ in range(25):
+        bs = tb.step(bs)
+        alone = [tm.step(s) for s in alone]
+    assert bs.x.is_cuda
+    for b, (s, o) in enumerate(zip(alone, bs.split(), strict=True)):
+        for name in ("x", "v", "alpha"):
+            d = (getattr(s, name) - getattr(o, name)).abs().max().item()
+            assert d <= 1e-9, f"scene {b} {name} differs by {d}"
