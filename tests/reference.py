@@ -147,6 +147,14 @@ def wall_density(x, nbr, xb, bnbr, vol_b, rho0, h, sigma):
     return rho0 + fade * num / den.clamp(min=1e-30)
 
 
+def wall_term(x, nbr, xb, bnbr, vol_b, rho0, h, sigma):
+    """rho_b_i B_i, B_i = sum_b V_b grad W_ib: the walls' part of the pressure sum per
+    unit kappa_i (rho_b_i = :func:`wall_density`)."""
+    _, gb = _grads(x, xb, h, sigma)
+    B = ((bnbr.to(x.dtype) * vol_b[None, :])[..., None] * gb).sum(1)
+    return wall_density(x, nbr, xb, bnbr, vol_b, rho0, h, sigma)[:, None] * B
+
+
 def dfsph_diagonal(x, nbr, xb, bnbr, vol_b, rho0, gamma, V0, h, sigma):
     """D_i = gamma_i G_i . H_i + V0 m_i sum_j gamma_j |grad W_ij|^2 with
     G_i = sum_j m_j grad W_ij + rho_b_i sum_b V_b grad W_ib,

@@ -125,14 +125,25 @@ def _kappa(c, seed):
     return torch.rand(c.n, generator=torch.Generator().manual_seed(seed), dtype=F64) * 50.0
 
 
+def test_op_wall_term():
+    c = case(seed=2)
+    def f(x, xb, vol_b, rho0):
+        return ops.launch(k_dfsph.F64.wall_term, c.n, _geo(c, x, xb) + [
+            vol_b, rho0, c.h, c.sigma], [z(c.n, 3)])[0]
+    assert gradcheck(f, req(c.x, c.xb, c.vol_b, c.rho0))
+
+
 @pytest.mark.parametrize("name", ["apply_pressure", "pressure_accel"])
 def test_op_pressure(name):
+    """The walls' term (computed once per step) composed with the pressure kernel."""
     c = case(seed=2)
     kern = getattr(k_dfsph.F64, name)
     def f(x, xb, vol_b, rho0, gamma, kappa, v):
         extra = [c.dt, v] if name == "apply_pressure" else []
-        return ops.launch(kern, c.n, _geo(c, x, xb) + [
-            vol_b, rho0, gamma, kappa, c.V0, c.h, c.sigma, *extra], [z(c.n, 3)])[0]
+        wall = ops.launch(k_dfsph.F64.wall_term, c.n, _geo(c, x, xb) + [
+            vol_b, rho0, c.h, c.sigma], [z(c.n, 3)])[0]
+        return ops.launch(kern, c.n, [x, c.nbr, c.count, wall, rho0, gamma, kappa, c.V0,
+                                      c.h, c.sigma, *extra], [z(c.n, 3)])[0]
     assert gradcheck(
         f, req(c.x, c.xb, c.vol_b, c.rho0, c.gamma, _kappa(c, 3), c.v))
 

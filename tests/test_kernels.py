@@ -452,15 +452,34 @@ def test_dfsph_kappa(dim, divergence):
     assert (we == 0).any() and (we > 0).sum() >= 3
 
 
+def _wall(c, rho0=None):
+    """dfsph.wall_term of case ``c``: rho_b B [n, 3]."""
+    out = poison(c.n, 3)
+    launch(k_dfsph.F64.wall_term, c.n, [
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
+        warr(c.vol_b), warr(c.rho0 if rho0 is None else rho0), c.h, c.sigma, wvec(out)])
+    return out
+
+
+@DIMS
+def test_dfsph_wall_term(dim):
+    c = make_case(dim, 61, zero_fractions=False)
+    wall = _wall(c)
+    close(wall, ref.wall_term(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0, c.h,
+                              c.sigma))
+    near = c.bcount > 0
+    assert near.any() and (~near).any()
+    assert (wall[~near] == 0).all() and (wall[near].abs().sum(1) > 0).all()
+
+
 @DIMS
 def test_dfsph_apply_pressure(dim):
     c = make_case(dim, 60)
     kappa = torch.rand(c.n, generator=torch.Generator().manual_seed(6), dtype=F64) * 50.0
     v = poison(c.n, 3)
     launch(k_dfsph.F64.apply_pressure, c.n, [
-        wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-        warr(c.vol_b), warr(c.rho0), warr(c.gamma), warr(kappa), c.V0, c.h, c.sigma, c.dt,
-        wvec(c.v), wvec(v)])
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
+        warr(kappa), c.V0, c.h, c.sigma, c.dt, wvec(c.v), wvec(v)])
     a = ref.pressure_accel(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0, c.gamma, kappa,
                            c.V0, c.h, c.sigma)
     close(v - c.v, c.dt * a)  # the update itself, tightly
@@ -485,9 +504,8 @@ def test_dfsph_factor_is_inverse_diagonal(dim, divergence):
     only_i[i] = kappa[i]
     v = c.v.clone()
     launch(k_dfsph.F64.apply_pressure, c.n, [
-        wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-        warr(c.vol_b), warr(c.rho0), warr(c.gamma), warr(only_i), c.V0, c.h, c.sigma, c.dt,
-        wvec(v), wvec(v)])  # in place (v_out aliases v), as the solver's fast path runs it
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
+        warr(only_i), c.V0, c.h, c.sigma, c.dt, wvec(v), wvec(v)])  # in place (v_out aliases v), as the solver's fast path runs it
     rate0 = ref.density_rate(c.x, c.v, *args, c.V0, c.h, c.sigma)
     rate1 = ref.density_rate(c.x, v, *args, c.V0, c.h, c.sigma)
     # d(rate_i)/d(kappa_i) = -dt D_i, and kappa_i = err_i / (dt^2 D_i)
@@ -752,9 +770,8 @@ def test_dfsph_pressure_accel(dim):
     kappa = torch.rand(c.n, generator=torch.Generator().manual_seed(15), dtype=F64) * 50.0
     out = poison(c.n, 3)
     launch(k_dfsph.F64.pressure_accel, c.n, [
-        wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-        warr(c.vol_b), warr(c.rho0), warr(c.gamma), warr(kappa), c.V0, c.h, c.sigma,
-        wvec(out)])
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
+        warr(kappa), c.V0, c.h, c.sigma, wvec(out)])
     close(out, ref.pressure_accel(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0,
                                   c.gamma, kappa, c.V0, c.h, c.sigma))
 

@@ -231,7 +231,7 @@ class BatchedSolver:
             return torch.as_tensor(np.asarray(values), dtype=dt, device=device).contiguous()
 
         t = self._t = {}
-        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new"):
+        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new", "wall"):
             t[name] = buf(N, 3)
         t["alpha"] = buf(N, K)
         t["alpha_new"] = buf(N, K)
@@ -367,7 +367,7 @@ class BatchedSolver:
         t, kp, kb = self._t, self.kp, self.kb
         B, dt = self.B, self.dt
         tol, min_it, max_it = self.tol[divergence], self.min_it[divergence], self.max_it
-        geo = [g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"], g["vol_b"]]
+        press = [g["x"], g["nbr"], g["count"], g["wall"]]  # apply_pressure's geometry
         kap_in = [g["x"], None, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"],
                   g["bcount"], g["vol_b"], g["rho_hat"], g["factor"], self.V0, self.h,
                   self.sigma, dt]
@@ -381,7 +381,7 @@ class BatchedSolver:
                 kap_in[1] = v
                 _, e0 = self._op(kp.kappa, kap_in + [0], [t["kappa"], t["err"]])
                 self._op(kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
-                self._op(kb.apply_pressure, geo + [
+                self._op(kb.apply_pressure, press + [
                     g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma, dt, t["sid"],
                     t["all_active"], 0, v], [out, ksum])
                 v = out
@@ -414,7 +414,7 @@ class BatchedSolver:
                 break
             if stop.any():
                 self._set_active(~done)
-            self._op(kb.apply_pressure, geo + [
+            self._op(kb.apply_pressure, press + [
                 g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, dt, t["sid"],
                 t["active"], accumulate, v], [out, t["kappa_sum"]])
             v = out
@@ -472,8 +472,10 @@ class BatchedSolver:
                                   [t["rho_hat"], t["health"]])
             self._check_health()
             (factor,) = self._op(kp.factor, geo + [rho0, gamma, V0, h, sigma], [t["factor"]])
+            (wall,) = self._op(kp.wall_term, geo + [rho0, h, sigma], [t["wall"]])
             g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
-                     vol_b=t["vol_b"], rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=factor)
+                     vol_b=t["vol_b"], rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=factor,
+                     wall=wall)
             # 3. divergence solve
             t["v_div"].copy_(v)
             v_div, it_div, err_div, _ = self._jacobi(t["v_div"], t["v_div"], True, g, None)

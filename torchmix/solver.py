@@ -161,7 +161,8 @@ class Solver:
             return torch.zeros(shape, dtype=dt, device=device)
 
         t = self._t = {}
-        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new", "a_p"):
+        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new", "a_p",
+                     "wall"):
             t[name] = buf(N, 3)
         t["alpha"] = buf(N, K)
         t["alpha_new"] = buf(N, K)
@@ -321,7 +322,7 @@ class Solver:
         key = "divergence" if divergence else "density"
         if not (c.grad and c.pressure_gradient == "recompute"):
             return self._jacobi(c, v, out_name, divergence, g, key, warm)
-        names = ("x", "rho_hat", "factor", "rho0", "gamma", "xb", "vb")
+        names = ("x", "rho_hat", "factor", "rho0", "gamma", "xb", "vb", "wall")
 
         def solve(v_in, warm_in, *tensors):
             inner = _Step(self, c.n, True, "unrolled", c.iterations)
@@ -360,8 +361,7 @@ class Solver:
                     ], [c.new("kappa"), c.new("err")])
                 (ksum,) = c.op(self.kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
                 (v,) = c.op(self.kp.apply_pressure, [
-                    g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"],
-                    g["vol_b"], g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma,
+                    g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma,
                     sc.dt, v,
                 ], [c.new(out_name)])
         while True:
@@ -383,8 +383,8 @@ class Solver:
                 it, err = fixed
                 break
             (v,) = c.op(self.kp.apply_pressure, [
-                g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"], g["vol_b"],
-                g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, sc.dt, v,
+                g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], kappa,
+                self.V0, self.h, self.sigma, sc.dt, v,
             ], [c.new(out_name)])
             if ksum is not None:
                 if c.grad:  # out of place: the ops saved ksum; rows >= N are zero
@@ -410,8 +410,9 @@ class Solver:
         fixed = c.iterations.get("density")
         it, err = 0, 0.0
         while True:
-            (a_p,) = c.op(self.kp.pressure_accel, geo + [
-                g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma,
+            (a_p,) = c.op(self.kp.pressure_accel, [
+                g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], kappa,
+                self.V0, self.h, self.sigma,
             ], [c.new("a_p")])
             kappa_next, err_t = c.op(self.ki.jacobi, geo + [
                 a_p, rho_adv, g["factor"], kappa, self.V0, self.h, self.sigma, dt,
@@ -442,8 +443,8 @@ class Solver:
         kappa, err_t = c.op(self.kw.tait_kappa, [g["rho_hat"], g["rho0"], c2],
                             [c.new("kappa"), c.new("err")])
         (v,) = c.op(self.kp.apply_pressure, [
-            g["x"], g["nbr"], g["count"], g["xb"], g["bnbr"], g["bcount"], g["vol_b"],
-            g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, self.scene.dt, v_star,
+            g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], kappa, self.V0,
+            self.h, self.sigma, self.scene.dt, v_star,
         ], [c.new("v_star")])
         return v, 0, float(err_t[:N].detach().sum().item()) / max(N, 1)
 
@@ -502,7 +503,9 @@ class Solver:
                 V0, h, sigma, self.V(*self.lo), self.V(*self.hi),
             ], [c.new("rho_hat"), t["health"]])
             self._check_health()
-            g.update(rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=t["factor"])
+            # the walls' pressure term per unit stiffness (rho_b B), once per step
+            (wall,) = c.op(self.kp.wall_term, geo + [rho0, h, sigma], [c.new("wall")])
+            g.update(rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=t["factor"], wall=wall)
             solver = sc.solver
             if solver in ("dfsph", "iisph"):
                 (g["factor"],) = c.op(self.kp.factor, geo + [rho0, gamma, V0, h, sigma],

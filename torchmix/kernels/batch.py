@@ -179,10 +179,7 @@ def build(s):
         x: wp.array(dtype=V),
         nbr: wp.array2d(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
-        xb: wp.array(dtype=V),
-        bnbr: wp.array2d(dtype=wp.int32),
-        bcount: wp.array(dtype=wp.int32),
-        vol_b: wp.array(dtype=s),
+        wall: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         kappa: wp.array(dtype=s),
@@ -202,8 +199,7 @@ def build(s):
         (v_out may be v; ksum is read and written by its own thread only)."""
         i = wp.tid()
         if active[sid[i]] != 0:
-            acc = pressure_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, rho0, kappa, V0, h,
-                               sigma)
+            acc = pressure_sum(i, x, nbr, count, wall, rho0, kappa, V0, h, sigma)
             v_out[i] = v[i] - (dt * gamma[i]) * acc
             if accumulate != 0:
                 ksum[i] = ksum[i] + kappa[i]

@@ -240,9 +240,8 @@ def build(s):
         kappa_out[i] = kap
         err_out[i] = e
 
-    @wp.func
-    def pressure_sum(
-        i: int,
+    @wp.kernel
+    def wall_term(
         x: wp.array(dtype=V),
         nbr: wp.array2d(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
@@ -251,37 +250,52 @@ def build(s):
         bcount: wp.array(dtype=wp.int32),
         vol_b: wp.array(dtype=s),
         rho0: wp.array(dtype=s),
+        h: s,
+        sigma: s,
+        wall_out: wp.array(dtype=V),
+    ):
+        """wall_out_i = rho_b_i B_i, B_i = sum_b V_b grad W_ib (rho_b_i of
+        :func:`wall_density`; 0 without wall neighbours): the walls' part of
+        :func:`pressure_sum` per unit kappa_i. It depends on positions and fractions
+        only, so it is computed once per step, not in every pressure iteration."""
+        i = wp.tid()
+        B = wall_gradient(i, x, xb, bnbr, bcount, vol_b, h, sigma)
+        rb = rho0[i]
+        if bcount[i] > 0:
+            nd = wall_sums(i, x, nbr, count, rho0, B, h, sigma)
+            rb = wall_density(rho0[i], nd[0], nd[1], B, h)
+        wall_out[i] = rb * B
+
+    @wp.func
+    def pressure_sum(
+        i: int,
+        x: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        wall: wp.array(dtype=V),
+        rho0: wp.array(dtype=s),
         kappa: wp.array(dtype=s),
         V0: s,
         h: s,
         sigma: s,
     ) -> V:
-        """sum_j m_j (kappa_i + kappa_j) grad W_ij + rho_b_i kappa_i sum_b V_b grad W_ib
-        (rho_b_i of :func:`wall_density`)."""
+        """sum_j m_j (kappa_i + kappa_j) grad W_ij + kappa_i rho_b_i sum_b V_b grad W_ib
+        (``wall`` = rho_b B of :func:`wall_term`)."""
         xi = x[i]
         ki = kappa[i]
-        ri = rho0[i]
         acc = V(s(0.0), s(0.0), s(0.0))
-        B = wall_gradient(i, x, xb, bnbr, bcount, vol_b, h, sigma)
-        rb = ri
-        if bcount[i] > 0:
-            nd = wall_sums(i, x, nbr, count, rho0, B, h, sigma)
-            rb = wall_density(ri, nd[0], nd[1], B, h)
         for n in range(count[i]):
             j = nbr[i, n]
             gw = kernel_grad(xi - x[j], h, sigma)
             acc += (V0 * rho0[j] * (ki + kappa[j])) * gw
-        return acc + (rb * ki) * B
+        return acc + ki * wall[i]
 
     @wp.kernel
     def apply_pressure(
         x: wp.array(dtype=V),
         nbr: wp.array2d(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
-        xb: wp.array(dtype=V),
-        bnbr: wp.array2d(dtype=wp.int32),
-        bcount: wp.array(dtype=wp.int32),
-        vol_b: wp.array(dtype=s),
+        wall: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         kappa: wp.array(dtype=s),
@@ -292,13 +306,13 @@ def build(s):
         v: wp.array(dtype=V),
         v_out: wp.array(dtype=V),
     ):
-        """v_out_i = v_i + dt * a_i^pressure.
+        """v_out_i = v_i + dt * a_i^pressure (``wall`` from :func:`wall_term`).
 
         ``v_out`` may be the same array as ``v`` (an in-place update: each thread reads
         and writes only its own particle); the differentiable path passes a new array.
         """
         i = wp.tid()
-        acc = pressure_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, rho0, kappa, V0, h, sigma)
+        acc = pressure_sum(i, x, nbr, count, wall, rho0, kappa, V0, h, sigma)
         v_out[i] = v[i] - (dt * gamma[i]) * acc
 
     @wp.kernel
@@ -306,10 +320,7 @@ def build(s):
         x: wp.array(dtype=V),
         nbr: wp.array2d(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
-        xb: wp.array(dtype=V),
-        bnbr: wp.array2d(dtype=wp.int32),
-        bcount: wp.array(dtype=wp.int32),
-        vol_b: wp.array(dtype=s),
+        wall: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         kappa: wp.array(dtype=s),
@@ -318,9 +329,10 @@ def build(s):
         sigma: s,
         a_out: wp.array(dtype=V),
     ):
-        """a_out_i = pressure acceleration of kappa (the formula of the module docstring)."""
+        """a_out_i = pressure acceleration of kappa (the formula of the module docstring;
+        ``wall`` from :func:`wall_term`)."""
         i = wp.tid()
-        acc = pressure_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, rho0, kappa, V0, h, sigma)
+        acc = pressure_sum(i, x, nbr, count, wall, rho0, kappa, V0, h, sigma)
         a_out[i] = -gamma[i] * acc
 
     @wp.kernel
@@ -340,7 +352,8 @@ def build(s):
             k = scale * kappa_prev[i]
         kappa_out[i] = k
 
-    return SimpleNamespace(factor=factor, kappa=kappa, apply_pressure=apply_pressure,
+    return SimpleNamespace(factor=factor, kappa=kappa, wall_term=wall_term,
+                           apply_pressure=apply_pressure,
                            pressure_accel=pressure_accel, density_rate=density_rate,
                            warm_kappa=warm_kappa, pressure_sum=pressure_sum)
 
