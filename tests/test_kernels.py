@@ -505,7 +505,8 @@ def test_dfsph_factor_is_inverse_diagonal(dim, divergence):
     v = c.v.clone()
     launch(k_dfsph.F64.apply_pressure, c.n, [
         wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
-        warr(only_i), c.V0, c.h, c.sigma, c.dt, wvec(v), wvec(v)])  # in place (v_out aliases v), as the solver's fast path runs it
+        warr(only_i), c.V0, c.h, c.sigma, c.dt, wvec(v), wvec(v)])
+    # (in place, v_out aliasing v, as the solver's fast path runs it)
     rate0 = ref.density_rate(c.x, c.v, *args, c.V0, c.h, c.sigma)
     rate1 = ref.density_rate(c.x, v, *args, c.V0, c.h, c.sigma)
     # d(rate_i)/d(kappa_i) = -dt D_i, and kappa_i = err_i / (dt^2 D_i)

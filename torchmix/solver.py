@@ -361,8 +361,8 @@ class Solver:
                     ], [c.new("kappa"), c.new("err")])
                 (ksum,) = c.op(self.kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
                 (v,) = c.op(self.kp.apply_pressure, [
-                    g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma,
-                    sc.dt, v,
+                    g["x"], g["nbr"], g["count"], g["wall"], g["rho0"], g["gamma"], ksum,
+                    self.V0, self.h, self.sigma, sc.dt, v,
                 ], [c.new(out_name)])
         while True:
             kappa, err_t = c.op(self.kp.kappa, [
