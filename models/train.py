@@ -12,8 +12,8 @@ Multi-GPU: run the same command under ``torchrun --nproc-per-node G``; with
 logs and writes checkpoints.
 
 Files in ``--out``: ``last.pt`` (every ``--ckpt-every`` steps and at the end),
-``best.pt`` (lowest validation rollout MSE), ``log.csv``, ``config.json``, and
-TensorBoard events when the ``tensorboard`` package is installed.
+``best.pt`` (lowest validation rollout MSE; the model without the optimizer),
+``log.csv``, ``config.json``, and TensorBoard events when the ``tensorboard`` package is installed.
 """
 
 from __future__ import annotations
@@ -334,9 +334,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             {"args": vars(args), "config": config.to_dict(), "case": case.to_dict(),
              "world_size": world, "device": str(device)}, indent=1, default=str) + "\n")
 
-    def checkpoint(step: int, path: Path) -> None:
-        _save(path, {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
-                     "scheduler": sched.state_dict(), "config": config.to_dict(),
+    def checkpoint(step: int, path: Path, resumable: bool = True) -> None:
+        # best.pt holds the model only (a third of last.pt's size: AdamW keeps two
+        # moments per weight); resuming reads last.pt
+        _save(path, {"step": step, "model": model.state_dict(),
+                     **({"optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+                        if resumable else {}),
+                     "config": config.to_dict(),
                      "case": case.to_dict(), "best": best, "args": vars(args),
                      "dataset": {"case": meta.get("case"), "dim": meta["dim"],
                                  "frame_dt": meta["frame_dt"],
@@ -379,7 +383,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                                   "seconds": time.perf_counter() - t0}), **val}
                 if val["val_rollout_mse"] < best:
                     best = val["val_rollout_mse"]
-                    checkpoint(step, out / "best.pt")
+                    checkpoint(step, out / "best.pt", resumable=False)
             if world > 1:
                 torch.distributed.barrier()
         if row is not None and rank == 0:

@@ -9,7 +9,8 @@
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
 # (default "train=96 valid=8 test=8"), GNS_SET (more overrides), GNS_GEN (generator options;
-# default "--workers 2 --batch 32"), TRAIN_MINUTES (default 15), MPS=1 (start the CUDA
+# default "--workers 2 --batch 32"), GNS_HEADS (default "node flux"), TRAIN_MINUTES
+# (default 15), MPS=1 (start the CUDA
 # MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control exists).
 # Run from the project root with torchmix importable (pip install -e ., or PYTHONPATH).
 set -u
@@ -106,7 +107,7 @@ sec_gns-data() {
 
 sec_gns-train() {
   local head
-  for head in node flux; do  # side by side on one GPU; --resume continues a cut run
+  for head in ${GNS_HEADS:-node flux}; do  # side by side on one GPU; --resume continues a cut run
     step $(awk "BEGIN{print int(60 * $TRAIN_MINUTES + 300)}") $PY -m models train --data "$GNS_DATA" \
       --out "$OUT/gns-$head" --device "$DEVICE" --minutes "$TRAIN_MINUTES" --resume \
       --phase-head $head --batch-size 4 --lr 3e-4 --lr-final 1e-6 --lr-decay-steps 50000 \
@@ -114,12 +115,12 @@ sec_gns-train() {
       > "$OUT/train-$head.log" 2>&1 &
   done
   wait
-  for head in node flux; do echo "== $head"; tail -3 "$OUT/gns-$head/log.csv"; done
+  for head in ${GNS_HEADS:-node flux}; do echo "== $head"; tail -3 "$OUT/gns-$head/log.csv"; done
 }
 
 sec_gns-eval() {
   local head ck
-  for head in node flux; do
+  for head in ${GNS_HEADS:-node flux}; do
     ck=$OUT/gns-$head/best.pt; [ -f "$ck" ] || ck=$OUT/gns-$head/last.pt
     step 200 $PY -m models evaluate --ckpt "$ck" --data "$GNS_DATA" \
       --out "$OUT/gns-$head/evaluate" --device "$DEVICE" --render 2

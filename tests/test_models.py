@@ -109,7 +109,8 @@ def test_minutes_budget_stops_with_a_checkpoint(tiny_data, tmp_path):
                 "--val-every", "500", "--log-every", "500"))
     ck = torch.load(tmp_path / "last.pt", weights_only=False)
     assert ck["step"] == 1
-    assert (tmp_path / "best.pt").exists()  # validated at the stop
+    best = torch.load(tmp_path / "best.pt", weights_only=False)  # validated at the stop
+    assert "optimizer" not in best and "optimizer" in ck  # best.pt: the model only
     train(_args(tiny_data, tmp_path, "--steps", "3", "--resume"))
     assert torch.load(tmp_path / "last.pt", weights_only=False)["step"] == 3
 
