@@ -10,9 +10,10 @@ scene runs the mixture model, 0: one phase, no exchange), the domain ``lo``/``hi
 Neighbours come from a *grouped* Warp hash grid (group = scene id), so a query only
 visits the points of its own scene: scenes may overlap in space, stay in their own
 coordinates, and see exactly the neighbour lists (same order) they see alone. The
-expressions below are those of density.py, dfsph.py, forces.py and mixture.py,
-term by term in the same order, so a scene stepped in a batch gives the same floats
-as stepped alone. Forward only (no adjoints are used).
+per-particle bodies are the functions of density.py, dfsph.py, forces.py and
+mixture.py, called with the scene's row of each table (``rho_k[b]``, ``gravity[b]``,
+...), so a scene stepped in a batch gives the same floats as stepped alone. Forward
+only (no adjoints are used).
 
 Health counters are per scene: ``health[sid * HEALTH_SIZE + slot]``.
 """
@@ -21,19 +22,23 @@ from types import SimpleNamespace
 
 import warp as wp
 
-from . import dfsph, sph
-from .mixture import ALPHA_EPS, MAX_PHASES
-from .neighbors import HEALTH_NONFINITE, HEALTH_OUTSIDE, HEALTH_SIZE
+from . import density as k_density
+from . import dfsph, forces, mixture
+from .neighbors import HEALTH_SIZE
 
 
 def build(s):
     V = wp.types.vector(3, s)
     M = wp.types.matrix((3, 3), s)
-    AV = wp.types.vector(MAX_PHASES, s)
-    k = sph.F32 if s == wp.float32 else sph.F64
-    kp = dfsph.F32 if s == wp.float32 else dfsph.F64
-    kernel_w, kernel_grad = k.kernel_w, k.kernel_grad
-    pressure_sum = kp.pressure_sum
+    f64 = s == wp.float64
+    kd = k_density.F64 if f64 else k_density.F32
+    kp = dfsph.F64 if f64 else dfsph.F32
+    kf = forces.F64 if f64 else forces.F32
+    km = mixture.F64 if f64 else mixture.F32
+    mixture_sums, density_sum, health_slot = kd.mixture_sums, kd.density_sum, kd.health_slot
+    kappa_error, pressure_sum = kp.kappa_error, kp.pressure_sum
+    nonpressure_velocity = kf.nonpressure_velocity
+    drift_tau, exchange_sum, write_exchange = km.drift_tau, km.exchange_sum, km.write_exchange
 
     @wp.kernel
     def neighbor_list(
@@ -79,18 +84,14 @@ def build(s):
         rho0_out: wp.array(dtype=s),
         gamma_out: wp.array(dtype=s),
     ):
+        """density.mixture_props with the densities of the particle's scene."""
         i = wp.tid()
         b = sid[i]
-        r0 = s(0.0)
-        inv = s(0.0)
-        for kk in range(alpha.shape[1]):
-            a = alpha[i, kk]
-            r0 += a * rho_k[b, kk]
-            inv += a / rho_k[b, kk]
-        rho0_out[i] = r0
+        sums = mixture_sums(alpha, rho_k[b], i)
+        rho0_out[i] = sums[0]
         g = s(1.0)
         if mix[b] != 0:
-            g = r0 * inv
+            g = sums[0] * sums[1]
         gamma_out[i] = g
 
     @wp.kernel
@@ -114,25 +115,10 @@ def build(s):
         """density.density with per-scene domains and health counters."""
         i = wp.tid()
         b = sid[i]
-        xi = x[i]
-        acc = kernel_w(s(0.0), h, sigma)
-        for n in range(count[i]):
-            j = nbr[i, n]
-            acc += kernel_w(wp.length(xi - x[j]), h, sigma)
-        rho = V0 * acc
-        for n in range(bcount[i]):
-            bb = bnbr[i, n]
-            rho += vol_b[bb] * kernel_w(wp.length(xi - xb[bb]), h, sigma)
-        rho_hat_out[i] = rho
-        l = lo[b]
-        u = hi[b]
-        if not (wp.isfinite(xi[0]) and wp.isfinite(xi[1]) and wp.isfinite(xi[2])):
-            wp.atomic_add(health, b * HEALTH_SIZE + HEALTH_NONFINITE, 1)
-        elif (xi[0] < l[0] or xi[1] < l[1] or xi[2] < l[2]
-              or xi[0] > u[0] or xi[1] > u[1] or xi[2] > u[2]):
-            wp.atomic_add(health, b * HEALTH_SIZE + HEALTH_OUTSIDE, 1)
-
-    density_rate = kp.density_rate
+        rho_hat_out[i] = density_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, V0, h, sigma)
+        slot = health_slot(x[i], lo[b], hi[b])
+        if slot >= 0:
+            wp.atomic_add(health, b * HEALTH_SIZE + slot, 1)
 
     @wp.kernel
     def kappa(
@@ -163,14 +149,10 @@ def build(s):
         e = s(0.0)
         kap = s(0.0)
         if active[sid[i]] != 0:
-            rate = density_rate(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, V0, h,
-                                sigma)
-            if divergence == 0:
-                e = wp.max(rho_hat[i] + dt * rate - s(1.0), s(0.0))
-                kap = e * dfsph_factor[i] / (dt * dt)
-            else:
-                e = dt * wp.max(rate, s(0.0))
-                kap = e * dfsph_factor[i] / (dt * dt)
+            ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
+                             dfsph_factor, V0, h, sigma, dt, divergence)
+            kap = ke[0]
+            e = ke[1]
         kappa_out[i] = kap
         err_out[i] = e
 
@@ -218,23 +200,14 @@ def build(s):
         mix: wp.array(dtype=wp.int32),
         tau_out: wp.array(dtype=M),
     ):
+        """mixture.drift_stress with the scene's densities, gravity and Cm (0 for a
+        scene without the mixture model)."""
         i = wp.tid()
         b = sid[i]
         tau = M()
         if mix[b] != 0:
-            w = Cm[b] * (gravity[b] - accel[i])
-            rm = rho0[i]
-            for kk in range(alpha.shape[1]):
-                ak = alpha[i, kk]
-                if ak > s(ALPHA_EPS):
-                    u = ((rho_k[b, kk] - rm) / rm) * w
-                    tau = tau - ak * wp.outer(u, u)
+            tau = drift_tau(i, alpha, accel, rho0, rho_k[b], gravity[b], Cm[b])
         tau_out[i] = tau
-
-    @wp.func
-    def pi_visc(vij: V, d: V, rho_sum: s, nu_h_cs: s, eps: s) -> s:
-        vx = wp.dot(vij, d)
-        return -s(2.0) * nu_h_cs / rho_sum * wp.min(vx, s(0.0)) / (wp.dot(d, d) + eps)
 
     @wp.kernel
     def nonpressure(
@@ -265,94 +238,9 @@ def build(s):
         """forces.nonpressure with per-scene gravity, viscosity and mixture flag."""
         i = wp.tid()
         b = sid[i]
-        use_mixture = mix[b]
-        g = gravity[b]
-        nu = nu_h_cs[b]
-        xi = x[i]
-        vi = v[i]
-        rhoi = rho0[i] * rho_hat[i]
-        eps = s(0.01) * h * h
-        a = g
-        for n in range(count[i]):
-            j = nbr[i, n]
-            d = xi - x[j]
-            gw = kernel_grad(d, h, sigma)
-            rhoj = rho0[j] * rho_hat[j]
-            p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
-            a -= (V0 * rho0[j] * p) * gw
-            if use_mixture != 0:
-                a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
-        for n in range(bcount[i]):
-            bb = bnbr[i, n]
-            d = xi - xb[bb]
-            gw = kernel_grad(d, h, sigma)
-            p = pi_visc(vi - vb[bb], d, s(2.0) * rhoi, nu, eps)
-            a -= (rho0[i] * vol_b[bb] * p) * gw
-        if use_mixture != 0:
-            a += (s(1.0) - gamma[i]) * (g - accel[i])
-        v_star_out[i] = vi + dt * a
-
-    @wp.func
-    def pair_separation_ok(i: int, j: int, alpha: wp.array2d(dtype=s), rho_k: AV, rmi: s,
-                           rmj: s, wi: V, wj: V, gw: V, vij: s, dt: s) -> int:
-        ok = int(1)
-        for kk in range(alpha.shape[1]):
-            ai = alpha[i, kk]
-            aj = alpha[j, kk]
-            fi = (ai * (rho_k[kk] - rmi) / rmi) * wi
-            fj = (aj * (rho_k[kk] - rmj) / rmj) * wj
-            sflux = dt * vij * wp.dot(fi + fj, gw)
-            if ai - sflux < s(0.0) or aj + sflux < s(0.0):
-                ok = 0
-        return ok
-
-    @wp.func
-    def exchange_sum(
-        i: int,
-        x: wp.array(dtype=V),
-        alpha: wp.array2d(dtype=s),
-        accel_new: wp.array(dtype=V),
-        nbr: wp.array2d(dtype=wp.int32),
-        count: wp.array(dtype=wp.int32),
-        rho_hat: wp.array(dtype=s),
-        rho0: wp.array(dtype=s),
-        rho_k: AV,
-        g: V,
-        cm: s,
-        dm: s,
-        V0: s,
-        h: s,
-        sigma: s,
-        dt: s,
-        guard_count: wp.array(dtype=wp.int32),
-    ) -> AV:
-        K = alpha.shape[1]
-        xi = x[i]
-        wi = cm * (g - accel_new[i])
-        rmi = rho0[i]
-        eps = s(0.01) * h * h
-        change = AV()
-        for n in range(count[i]):
-            j = nbr[i, n]
-            d = xi - x[j]
-            gw = kernel_grad(d, h, sigma)
-            vij = s(0.5) * (V0 / rho_hat[i] + V0 / rho_hat[j])
-            wj = cm * (g - accel_new[j])
-            rmj = rho0[j]
-            sep_ok = pair_separation_ok(i, j, alpha, rho_k, rmi, rmj, wi, wj, gw, vij, dt)
-            if sep_ok == 0:
-                wp.atomic_add(guard_count, 0, 1)
-            lap = s(2.0) * dm * vij * wp.dot(d, gw) / (wp.dot(d, d) + eps)
-            for kk in range(K):
-                ai = alpha[i, kk]
-                aj = alpha[j, kk]
-                delta = dt * lap * (ai - aj)
-                if sep_ok == 1:
-                    fi = (ai * (rho_k[kk] - rmi) / rmi) * wi
-                    fj = (aj * (rho_k[kk] - rmj) / rmj) * wj
-                    delta -= dt * vij * wp.dot(fi + fj, gw)
-                change[kk] += delta
-        return change
+        v_star_out[i] = nonpressure_velocity(i, x, v, accel, nbr, count, xb, vb, bnbr, bcount,
+                                             vol_b, rho_hat, rho0, gamma, tau, gravity[b],
+                                             nu_h_cs[b], V0, h, sigma, dt, mix[b])
 
     @wp.kernel
     def phase_exchange(
@@ -380,24 +268,13 @@ def build(s):
         without the mixture model (one phase) keeps its fractions."""
         i = wp.tid()
         b = sid[i]
-        K = alpha.shape[1]
         if mix[b] == 0:
-            for kk in range(K):
+            for kk in range(alpha.shape[1]):
                 alpha_out[i, kk] = alpha[i, kk]
             return
-        rk = AV()
-        for kk in range(K):
-            rk[kk] = rho_k[b, kk]
-        change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rk,
+        change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k[b],
                               gravity[b], Cm[b], Dm[b], V0, h, sigma, dt, guard_count)
-        total = s(0.0)
-        for kk in range(K):
-            total += wp.min(wp.max(alpha[i, kk] + change[kk], s(0.0)), s(1.0))
-        for kk in range(K):
-            a = alpha[i, kk]
-            if total > s(0.0):
-                a = wp.clamp(alpha[i, kk] + change[kk], s(0.0), s(1.0)) / total
-            alpha_out[i, kk] = a
+        write_exchange(i, alpha, change, alpha_out)
 
     return SimpleNamespace(neighbor_list=neighbor_list, mixture_props=mixture_props,
                            density=density, kappa=kappa, apply_pressure=apply_pressure,

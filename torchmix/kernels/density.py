@@ -41,6 +41,43 @@ def build(s):
             g = sums[0] * sums[1]
         gamma_out[i] = g
 
+    @wp.func
+    def density_sum(
+        i: int,
+        x: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        xb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        V0: s,
+        h: s,
+        sigma: s,
+    ) -> s:
+        """rho_hat_i = V0 (W(0) + sum_j W_ij) + sum_b V_b W_ib."""
+        xi = x[i]
+        acc = kernel_w(s(0.0), h, sigma)
+        for n in range(count[i]):
+            j = nbr[i, n]
+            acc += kernel_w(wp.length(xi - x[j]), h, sigma)
+        rho = V0 * acc
+        for n in range(bcount[i]):
+            b = bnbr[i, n]
+            rho += vol_b[b] * kernel_w(wp.length(xi - xb[b]), h, sigma)
+        return rho
+
+    @wp.func
+    def health_slot(xi: V, lo: V, hi: V) -> int:
+        """HEALTH_NONFINITE, HEALTH_OUTSIDE (outside [lo, hi]) or -1 (fine)."""
+        slot = int(-1)
+        if not (wp.isfinite(xi[0]) and wp.isfinite(xi[1]) and wp.isfinite(xi[2])):
+            slot = HEALTH_NONFINITE
+        elif (xi[0] < lo[0] or xi[1] < lo[1] or xi[2] < lo[2]
+              or xi[0] > hi[0] or xi[1] > hi[1] or xi[2] > hi[2]):
+            slot = HEALTH_OUTSIDE
+        return slot
+
     @wp.kernel
     def density(
         x: wp.array(dtype=V),
@@ -63,23 +100,14 @@ def build(s):
         Also counts non-finite and out-of-domain particles into ``health``.
         """
         i = wp.tid()
-        xi = x[i]
-        acc = kernel_w(s(0.0), h, sigma)
-        for n in range(count[i]):
-            j = nbr[i, n]
-            acc += kernel_w(wp.length(xi - x[j]), h, sigma)
-        rho = V0 * acc
-        for n in range(bcount[i]):
-            b = bnbr[i, n]
-            rho += vol_b[b] * kernel_w(wp.length(xi - xb[b]), h, sigma)
-        rho_hat_out[i] = rho
-        if not (wp.isfinite(xi[0]) and wp.isfinite(xi[1]) and wp.isfinite(xi[2])):
-            wp.atomic_add(health, HEALTH_NONFINITE, 1)
-        elif (xi[0] < lo[0] or xi[1] < lo[1] or xi[2] < lo[2]
-              or xi[0] > hi[0] or xi[1] > hi[1] or xi[2] > hi[2]):
-            wp.atomic_add(health, HEALTH_OUTSIDE, 1)
+        rho_hat_out[i] = density_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, V0, h, sigma)
+        slot = health_slot(x[i], lo, hi)
+        if slot >= 0:
+            wp.atomic_add(health, slot, 1)
 
-    return SimpleNamespace(mixture_props=mixture_props, density=density)
+    return SimpleNamespace(mixture_props=mixture_props, density=density,
+                           mixture_sums=mixture_sums, density_sum=density_sum,
+                           health_slot=health_slot)
 
 
 F32 = build(wp.float32)

@@ -199,6 +199,37 @@ def build(s):
             acc += vol_b[b] * wp.dot(vi - vb[b], kernel_grad(xi - xb[b], h, sigma))
         return acc
 
+    V2 = wp.types.vector(2, s)
+
+    @wp.func
+    def kappa_error(
+        i: int,
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        xb: wp.array(dtype=V),
+        vb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        rho_hat: wp.array(dtype=s),
+        dfsph_factor: wp.array(dtype=s),
+        V0: s,
+        h: s,
+        sigma: s,
+        dt: s,
+        divergence: int,
+    ) -> V2:
+        """(kappa_i, error_i) of :func:`kappa`."""
+        rate = density_rate(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, V0, h, sigma)
+        e = s(0.0)
+        if divergence == 0:
+            e = wp.max(rho_hat[i] + dt * rate - s(1.0), s(0.0))
+        else:
+            e = dt * wp.max(rate, s(0.0))
+        return V2(e * dfsph_factor[i] / (dt * dt), e)
+
     @wp.kernel
     def kappa(
         x: wp.array(dtype=V),
@@ -228,17 +259,10 @@ def build(s):
         divergence = 1: divergence solve, error = dt * max(Drho_hat/Dt, 0).
         """
         i = wp.tid()
-        rate = density_rate(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, V0, h, sigma)
-        e = s(0.0)
-        kap = s(0.0)
-        if divergence == 0:
-            e = wp.max(rho_hat[i] + dt * rate - s(1.0), s(0.0))
-            kap = e * dfsph_factor[i] / (dt * dt)
-        else:
-            e = dt * wp.max(rate, s(0.0))
-            kap = e * dfsph_factor[i] / (dt * dt)
-        kappa_out[i] = kap
-        err_out[i] = e
+        ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
+                         dfsph_factor, V0, h, sigma, dt, divergence)
+        kappa_out[i] = ke[0]
+        err_out[i] = ke[1]
 
     @wp.kernel
     def wall_term(
@@ -355,7 +379,8 @@ def build(s):
     return SimpleNamespace(factor=factor, kappa=kappa, wall_term=wall_term,
                            apply_pressure=apply_pressure,
                            pressure_accel=pressure_accel, density_rate=density_rate,
-                           warm_kappa=warm_kappa, pressure_sum=pressure_sum)
+                           warm_kappa=warm_kappa, pressure_sum=pressure_sum,
+                           kappa_error=kappa_error)
 
 
 F32 = build(wp.float32)

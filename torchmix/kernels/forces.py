@@ -28,6 +28,56 @@ def build(s):
         vx = wp.dot(vij, d)
         return -s(2.0) * nu_h_cs / rho_sum * wp.min(vx, s(0.0)) / (wp.dot(d, d) + eps)
 
+    @wp.func
+    def nonpressure_velocity(
+        i: int,
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        accel: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        xb: wp.array(dtype=V),
+        vb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        rho_hat: wp.array(dtype=s),
+        rho0: wp.array(dtype=s),
+        gamma: wp.array(dtype=s),
+        tau: wp.array(dtype=M),
+        g: V,
+        nu: s,
+        V0: s,
+        h: s,
+        sigma: s,
+        dt: s,
+        use_mixture: int,
+    ) -> V:
+        """v*_i of :func:`nonpressure` with gravity ``g`` and viscosity ``nu`` (h c_s)."""
+        xi = x[i]
+        vi = v[i]
+        rhoi = rho0[i] * rho_hat[i]
+        eps = s(0.01) * h * h
+        a = g
+        for n in range(count[i]):
+            j = nbr[i, n]
+            d = xi - x[j]
+            gw = kernel_grad(d, h, sigma)
+            rhoj = rho0[j] * rho_hat[j]
+            p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
+            a -= (V0 * rho0[j] * p) * gw
+            if use_mixture != 0:
+                a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
+        for n in range(bcount[i]):
+            b = bnbr[i, n]
+            d = xi - xb[b]
+            gw = kernel_grad(d, h, sigma)
+            p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
+            a -= (rho0[i] * vol_b[b] * p) * gw
+        if use_mixture != 0:
+            a += (s(1.0) - gamma[i]) * (g - accel[i])
+        return vi + dt * a
+
     @wp.kernel
     def nonpressure(
         x: wp.array(dtype=V),
@@ -59,31 +109,9 @@ def build(s):
         that their adjoints are returned.
         """
         i = wp.tid()
-        g = gravity[0]
-        nu = nu_h_cs[0]
-        xi = x[i]
-        vi = v[i]
-        rhoi = rho0[i] * rho_hat[i]
-        eps = s(0.01) * h * h
-        a = g
-        for n in range(count[i]):
-            j = nbr[i, n]
-            d = xi - x[j]
-            gw = kernel_grad(d, h, sigma)
-            rhoj = rho0[j] * rho_hat[j]
-            p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
-            a -= (V0 * rho0[j] * p) * gw
-            if use_mixture != 0:
-                a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
-        for n in range(bcount[i]):
-            b = bnbr[i, n]
-            d = xi - xb[b]
-            gw = kernel_grad(d, h, sigma)
-            p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
-            a -= (rho0[i] * vol_b[b] * p) * gw
-        if use_mixture != 0:
-            a += (s(1.0) - gamma[i]) * (g - accel[i])
-        v_star_out[i] = vi + dt * a
+        v_star_out[i] = nonpressure_velocity(i, x, v, accel, nbr, count, xb, vb, bnbr, bcount,
+                                             vol_b, rho_hat, rho0, gamma, tau, gravity[0],
+                                             nu_h_cs[0], V0, h, sigma, dt, use_mixture)
 
     @wp.kernel
     def advect(
@@ -100,7 +128,8 @@ def build(s):
         x_out[i] = x[i] + dt * vn
         accel_out[i] = (vn - v_old[i]) / dt
 
-    return SimpleNamespace(nonpressure=nonpressure, advect=advect)
+    return SimpleNamespace(nonpressure=nonpressure, advect=advect,
+                           nonpressure_velocity=nonpressure_velocity)
 
 
 F32 = build(wp.float32)

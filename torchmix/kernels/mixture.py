@@ -46,6 +46,20 @@ def build(s):
     kernel_grad = k.kernel_grad
     AV = wp.types.vector(MAX_PHASES, s)  # per-phase accumulator (K <= MAX_PHASES)
 
+    @wp.func
+    def drift_tau(i: int, alpha: wp.array2d(dtype=s), accel: wp.array(dtype=V),
+                  rho0: wp.array(dtype=s), rho_k: wp.array(dtype=s), g: V, cm: s) -> M:
+        """tau_Dm,i of :func:`drift_stress` with gravity ``g`` and ``Cm`` = cm."""
+        w = cm * (g - accel[i])
+        rm = rho0[i]
+        tau = M()
+        for kk in range(alpha.shape[1]):
+            ak = alpha[i, kk]
+            if ak > s(ALPHA_EPS):
+                u = ((rho_k[kk] - rm) / rm) * w
+                tau = tau - ak * wp.outer(u, u)
+        return tau
+
     @wp.kernel
     def drift_stress(
         alpha: wp.array2d(dtype=s),
@@ -58,15 +72,7 @@ def build(s):
     ):
         """tau_Dm,i = -sum_k alpha_ik u_mk0,i u_mk0,i^T (a 3x3 tensor per particle)."""
         i = wp.tid()
-        w = Cm[0] * (gravity[0] - accel[i])
-        rm = rho0[i]
-        tau = M()
-        for kk in range(alpha.shape[1]):
-            ak = alpha[i, kk]
-            if ak > s(ALPHA_EPS):
-                u = ((rho_k[kk] - rm) / rm) * w
-                tau = tau - ak * wp.outer(u, u)
-        tau_out[i] = tau
+        tau_out[i] = drift_tau(i, alpha, accel, rho0, rho_k, gravity[0], Cm[0])
 
     @wp.func
     def pair_separation_ok(
@@ -154,6 +160,17 @@ def build(s):
             total += a
         return total
 
+    @wp.func
+    def write_exchange(i: int, alpha: wp.array2d(dtype=s), change: AV,
+                       alpha_out: wp.array2d(dtype=s)):
+        """alpha_out_i = clamp(alpha_i + change, 0, 1), renormalised to sum to 1."""
+        total = clamped_total(alpha, i, change, 1)
+        for kk in range(alpha.shape[1]):
+            a = alpha[i, kk]
+            if total > s(0.0):
+                a = wp.clamp(alpha[i, kk] + change[kk], s(0.0), s(1.0)) / total
+            alpha_out[i, kk] = a
+
     @wp.kernel
     def phase_exchange(
         x: wp.array(dtype=V),
@@ -182,12 +199,7 @@ def build(s):
         i = wp.tid()
         change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k,
                               gravity[0], Cm[0], Dm[0], V0, h, sigma, dt, guard_count)
-        total = clamped_total(alpha, i, change, 1)
-        for kk in range(alpha.shape[1]):
-            a = alpha[i, kk]
-            if total > s(0.0):
-                a = wp.clamp(alpha[i, kk] + change[kk], s(0.0), s(1.0)) / total
-            alpha_out[i, kk] = a
+        write_exchange(i, alpha, change, alpha_out)
 
     GV = wp.types.vector(3, s)
 
@@ -315,7 +327,8 @@ def build(s):
 
     return SimpleNamespace(drift_stress=drift_stress, phase_exchange=phase_exchange, M=M,
                            alpha_gradient=alpha_gradient, ren_drift=ren_drift,
-                           ren_exchange=ren_exchange)
+                           ren_exchange=ren_exchange, drift_tau=drift_tau,
+                           exchange_sum=exchange_sum, write_exchange=write_exchange)
 
 
 F32 = build(wp.float32)
