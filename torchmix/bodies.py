@@ -28,6 +28,26 @@ def _pad3(v: Sequence[float]) -> tuple[float, float, float]:
     return (v + (0.0, 0.0, 0.0))[:3]
 
 
+# constant tensors of a motion on a device, made once: a torch.tensor(..., device=cuda)
+# from host data is a blocking copy that would wait for the stream every step
+_CONSTS: dict[tuple, tuple[torch.Tensor, ...]] = {}
+
+
+def _frozen_values(v):
+    return tuple(_frozen_values(u) for u in v) if isinstance(v, (list, tuple)) else float(v)
+
+
+def _consts(device: torch.device, dtype: torch.dtype, *values) -> tuple:
+    """``values`` (nested sequences of numbers) as tensors on ``device``, cached."""
+    key = (str(device), dtype, _frozen_values(values))
+    out = _CONSTS.get(key)
+    if out is None:
+        if len(_CONSTS) > 4096:
+            _CONSTS.clear()
+        out = _CONSTS[key] = tuple(torch.tensor(v, dtype=dtype, device=device) for v in values)
+    return out
+
+
 @dataclass(frozen=True)
 class Rotation:
     """Rotation about ``center`` [m] at ``omega`` [rad/s] between ``start`` and ``stop`` [s];
@@ -55,9 +75,8 @@ class Rotation:
 
     def evaluate(self, x0: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions and velocities [n, 3] at time t of body points x0 [n, 3]."""
-        dev, dt = x0.device, x0.dtype
-        c = torch.tensor(_pad3(self.center), dtype=dt, device=dev)
-        n = torch.tensor(self.axis, dtype=dt, device=dev)
+        dt = x0.dtype
+        c, n = _consts(x0.device, dt, _pad3(self.center), self.axis)
         n = n / n.norm()
         tt = t.to(dt)
         dur = self.stop - self.start
@@ -100,9 +119,9 @@ class Translation:
             raise SceneError(f"Translation.times must increase, got {self.times}")
 
     def evaluate(self, x0: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        dev, dt = x0.device, x0.dtype
-        T = torch.tensor(self.times, dtype=torch.float64, device=dev)
-        P = torch.tensor([_pad3(p) for p in self.positions], dtype=torch.float64, device=dev)
+        dt = x0.dtype
+        T, P = _consts(x0.device, torch.float64, self.times,
+                       [_pad3(p) for p in self.positions])
         tt = t.to(torch.float64).reshape(1)
         i = torch.clamp(torch.searchsorted(T, tt, right=True) - 1, 0, len(self.times) - 2)
         t0, t1 = T[i], T[i + 1]
