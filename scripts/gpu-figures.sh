@@ -3,8 +3,8 @@
 #
 #   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
 #
-# Sections: tests bench cache grad table reproduce datagen gns-data gns-train gns-eval
-# (datagen starts with scripts/bench_batch.py: batched scenes vs one at a time)
+# Sections: tests bench cache grad table reproduce batch datagen gns-data gns-train gns-eval
+# (batch: scripts/bench_batch.py, batched scenes vs one at a time, BATCH_SIZES)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
@@ -73,10 +73,14 @@ sec_grad() { step 200 $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 
 
 sec_reproduce() { step 400 $PY -m torchmix.reproduce --device "$DEVICE" --out "$OUT/reproduction"; }
 
-sec_datagen() {
-  # the batched solver against one scene at a time, at mix2d's spacing (~1.6k particles)
+# the batched solver against one scene at a time, at mix2d's spacing (~1.6k particles)
+sec_batch() {
+  # shellcheck disable=SC2086
   step 150 $PY scripts/bench_batch.py --device "$DEVICE" --spacing 0.01 --steps 100 \
-    --sizes 1 8 32 128
+    --sizes ${BATCH_SIZES:-1 8 32 128}
+}
+
+sec_datagen() {
   # concurrent workers, unbatched: 1 and 8 processes on the GPU
   step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 \
     --no-previews --set splits.train=2 --set splits.valid=0 --set splits.test=0
@@ -130,7 +134,7 @@ sec_gns-eval() {
     --device "$DEVICE" --trajectories 4
 }
 
-ALL="tests bench cache grad table reproduce datagen gns-data gns-train gns-eval"
+ALL="tests bench cache grad table reproduce batch datagen gns-data gns-train gns-eval"
 [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { sed -n 2,13p "$0"; exit 0; }
 nvidia-smi -L 2>/dev/null
 for s in ${@:-$ALL}; do
