@@ -9,7 +9,8 @@
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
 # (default "train=96 valid=8 test=8"), GNS_SET (more overrides), GNS_GEN (generator options;
-# default "--workers 2 --batch 32"), GNS_HEADS (default "node flux"), TRAIN_MINUTES
+# default "--workers 2 --batch 32"), GNS_HEADS (default "node flux"), BENCH_TRAJECTORIES
+# (test scenes of the learned-vs-physical bench, default 4), TRAIN_MINUTES
 # (default 15), MPS=1 (start the CUDA
 # MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control exists).
 # Run from the project root with torchmix importable (pip install -e ., or PYTHONPATH).
@@ -131,7 +132,7 @@ sec_gns-eval() {
   done
   ck=$OUT/gns-node/best.pt; [ -f "$ck" ] || ck=$OUT/gns-node/last.pt
   step 400 $PY -m models bench --ckpt "$ck" --data "$GNS_DATA" --out "$OUT/bench-learned" \
-    --device "$DEVICE" --trajectories 4
+    --device "$DEVICE" --trajectories "${BENCH_TRAJECTORIES:-4}"
 }
 
 ALL="tests bench cache grad table reproduce batch datagen gns-data gns-train gns-eval"
