@@ -92,3 +92,30 @@ def test_rotation_ramp_is_smooth():
     assert np.abs(np.diff(speeds)).max() <= 2.0 / 0.2 * 0.01 + 1e-9  # no jumps
     # final angle: omega * (stop - start - ramp)
     assert abs(angles[-1] - 2.0 * 0.8) < 1e-9
+
+
+def test_motion_constants_made_once_per_device():
+    """Rotation and Translation build their constant tensors once per device and dtype
+    (a host-to-CUDA copy every step would wait for the stream); later steps reuse them,
+    and two motions with other values get their own."""
+    from torchmix import bodies
+
+    rot = RigidBody(np.array([[0.3, 0.1]]), Rotation(center=(0.2, 0.1), omega=2.0),
+                    support=0.04)
+    tr = RigidBody(np.zeros((1, 2)), Translation((0.0, 1.0), ((0, 0), (1, 0))), support=0.04)
+    for body in (rot, tr):
+        body.evaluate(torch.tensor(0.1, dtype=torch.float64), torch.float64)
+    made = len(bodies._CONSTS)
+    for k in range(5):
+        t = torch.tensor(0.2 + 0.1 * k, dtype=torch.float64)
+        x, _ = rot.evaluate(t, torch.float64)
+        theta = 2.0 * float(t)
+        expect = [0.2 + 0.1 * math.cos(theta), 0.1 + 0.1 * math.sin(theta)]
+        np.testing.assert_allclose(x[0, :2].numpy(), expect, atol=1e-12)
+        tr.evaluate(t, torch.float64)
+    assert len(bodies._CONSTS) == made
+    other = RigidBody(np.array([[0.3, 0.1]]), Rotation(center=(0.25, 0.1), omega=2.0),
+                      support=0.04)
+    x, _ = other.evaluate(torch.tensor(0.0, dtype=torch.float64), torch.float64)
+    np.testing.assert_allclose(x[0, :2].numpy(), [0.3, 0.1], atol=1e-12)
+    assert len(bodies._CONSTS) == made + 1
