@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from killrun import kill_then_resume
 
 import datagen
 import torchmix as tm
@@ -263,35 +261,7 @@ def test_blow_up_is_redrawn_with_recorded_seed(tmp_path, monkeypatch):
 
 
 def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
-    sets = ["--set", "splits.train=6", "--set", "splits.valid=0", "--set", "splits.test=0",
-            "--set", "simulation.frames=31", "--set", "simulation.write_every=4",
-            "--set", "output.previews=0"]
-    cmd = [sys.executable, "-m", "datagen", "quickstart", "--device", "cpu", "-q", *sets]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    out = tmp_path / "killed"
-    proc = subprocess.Popen([*cmd, "--out", str(out)], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    folder = out / "trajectories" / "train"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if folder.exists() and len(list(folder.glob("*.h5"))) >= 2:
-            break
-        time.sleep(0.01)
-    assert proc.poll() is None, "the run finished before it could be killed; make it longer"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert not (out / "metadata.json").exists() and not (out / "train.h5").exists()
-    finished = sorted(p.name for p in folder.glob("*.h5"))
-    assert 2 <= len(finished) < 6
-    for p in folder.glob("*.h5"):  # every file that looks complete is complete
-        with h5py.File(p) as f:
-            assert f[p.stem]["position"].shape[0] == 31
-    assert not tio.validate(out).ok
-    assert subprocess.run([*cmd, "--out", str(out)], cwd=REPO, env=env,
-                          timeout=300).returncode == 0
-    assert not list(folder.glob("*.tmp-*"))
-    full = tmp_path / "uninterrupted"
-    assert cli.main(["quickstart", "--device", "cpu", "-q", *sets, "--out", str(full)]) == 0
+    out, full = kill_then_resume(tmp_path, 6)
     assert_same(dataset_content(out), dataset_content(full))
 
 

@@ -4,16 +4,14 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from killrun import kill_then_resume
 
 from datagen import cli, generator
 from datagen.recipe import load_recipe
@@ -280,34 +278,5 @@ def test_help_documents_batch():
 
 
 def test_batch_resume_after_sigkill_matches_uninterrupted(tmp_path):
-    sets = ["--set", "splits.train=8", "--set", "splits.valid=0", "--set", "splits.test=0",
-            "--set", "simulation.frames=31", "--set", "simulation.write_every=4",
-            "--set", "output.previews=0"]
-    cmd = [sys.executable, "-m", "datagen", "quickstart", "--device", "cpu", "-q", *sets,
-           "--batch", "2"]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    out = tmp_path / "killed"
-    proc = subprocess.Popen([*cmd, "--out", str(out)], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    folder = out / "trajectories" / "train"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if folder.exists() and len(list(folder.glob("*.h5"))) >= 2:
-            break
-        time.sleep(0.01)
-    assert proc.poll() is None, "the run finished before it could be killed; make it longer"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert not (out / "metadata.json").exists() and not (out / "train.h5").exists()
-    finished = sorted(p.name for p in folder.glob("*.h5"))
-    assert 2 <= len(finished) < 8
-    for p in folder.glob("*.h5"):  # every file that looks complete is complete
-        with h5py.File(p) as f:
-            assert f[p.stem]["position"].shape[0] == 31
-    assert not tio.validate(out).ok
-    assert subprocess.run([*cmd, "--out", str(out)], cwd=REPO, env=env,
-                          timeout=300).returncode == 0
-    assert not list(folder.glob(f"*{tio.format.TMP_MARK}*"))
-    full = tmp_path / "uninterrupted"
-    assert cli.main(["quickstart", "--device", "cpu", "-q", *sets, "--out", str(full)]) == 0
+    out, full = kill_then_resume(tmp_path, 8, "--batch", "2")
     assert_same_content(trajectories(out), trajectories(full))
