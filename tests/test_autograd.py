@@ -442,7 +442,13 @@ def test_cuda_step_gradcheck(solver, mixture):
     sc = tiny_scene(solver, mixture)
     s = tiny_state(sc, device="cuda")
     ins = [t.cuda() for t in (*state_inputs(s), *param_tensors(sc))]
-    assert gradcheck(rollout_fn(s, 1), req(*ins), fast_mode=solver != "dfsph")
+    # Warp's adjoints add each pair's gradient into the neighbour's entry with atomics;
+    # on CUDA their order varies between backward passes, so two passes differ in the
+    # last bits (float64). The first GPU run (H100, 2026-12-13) failed only gradcheck's
+    # reentrancy check at nondet_tol = 0; the Jacobian is compared at the usual
+    # tolerances either way.
+    assert gradcheck(rollout_fn(s, 1), req(*ins), fast_mode=solver != "dfsph",
+                     nondet_tol=1e-10)
 
 
 @pytest.mark.cuda
