@@ -104,8 +104,10 @@ def _v3(val):
 def test_op_factor():
     c = case()
     def f(x, xb, vol_b, rho0, gamma):
+        wall = ops.launch(k_dfsph.F64.wall_term, c.n, _geo(c, x, xb) + [
+            vol_b, rho0, c.h, c.sigma], [z(c.n, 3)])[0]
         return ops.launch(k_dfsph.F64.factor, c.n, _geo(c, x, xb) + [
-            vol_b, rho0, gamma, c.V0, c.h, c.sigma], [z(c.n)])[0]
+            vol_b, wall, rho0, gamma, c.V0, c.h, c.sigma], [z(c.n)])[0]
     assert gradcheck(f, req(c.x, c.xb, c.vol_b, c.rho0, c.gamma))
 
 

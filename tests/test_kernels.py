@@ -404,7 +404,8 @@ def test_density_health(dim):
 def _factor(c, out):
     launch(ns(k_dfsph, c.x.dtype).factor, c.n, [
         wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-        warr(c.vol_b), warr(c.rho0), warr(c.gamma), c.V0, c.h, c.sigma, warr(out)])
+        warr(c.vol_b), wvec(_wall(c)), warr(c.rho0), warr(c.gamma), c.V0, c.h, c.sigma,
+        warr(out)])
 
 
 @DIMS
@@ -452,12 +453,12 @@ def test_dfsph_kappa(dim, divergence):
     assert (we == 0).any() and (we > 0).sum() >= 3
 
 
-def _wall(c, rho0=None):
+def _wall(c):
     """dfsph.wall_term of case ``c``: rho_b B [n, 3]."""
-    out = poison(c.n, 3)
-    launch(k_dfsph.F64.wall_term, c.n, [
+    out = poison(c.n, 3, dtype=c.x.dtype)
+    launch(ns(k_dfsph, c.x.dtype).wall_term, c.n, [
         wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-        warr(c.vol_b), warr(c.rho0 if rho0 is None else rho0), c.h, c.sigma, wvec(out)])
+        warr(c.vol_b), warr(c.rho0), c.h, c.sigma, wvec(out)])
     return out
 
 

@@ -471,8 +471,9 @@ class BatchedSolver:
             rho_hat, _ = self._op(kb.density, geo + [V0, h, sigma, t["sid"], t["lo"], t["hi"]],
                                   [t["rho_hat"], t["health"]])
             self._check_health()
-            (factor,) = self._op(kp.factor, geo + [rho0, gamma, V0, h, sigma], [t["factor"]])
             (wall,) = self._op(kp.wall_term, geo + [rho0, h, sigma], [t["wall"]])
+            (factor,) = self._op(kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
+                                 [t["factor"]])
             g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
                      vol_b=t["vol_b"], rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=factor,
                      wall=wall)

@@ -508,7 +508,7 @@ class Solver:
             g.update(rho0=rho0, gamma=gamma, rho_hat=rho_hat, factor=t["factor"], wall=wall)
             solver = sc.solver
             if solver in ("dfsph", "iisph"):
-                (g["factor"],) = c.op(self.kp.factor, geo + [rho0, gamma, V0, h, sigma],
+                (g["factor"],) = c.op(self.kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
                                       [c.new("factor")])
             # 3. divergence solve (DFSPH): v(t) made divergence free
             v_div, it_div, err_div, kappa_out = v, 0, 0.0, None

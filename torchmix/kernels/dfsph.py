@@ -119,30 +119,27 @@ def build(s):
         bnbr: wp.array2d(dtype=wp.int32),
         bcount: wp.array(dtype=wp.int32),
         vol_b: wp.array(dtype=s),
+        wall: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         V0: s,
         h: s,
         sigma: s,
     ) -> M:
-        """Rows G_i, H_i and (S_i, 0, 0), S_i = sum_j gamma_j |grad W_ij|^2."""
+        """Rows G_i, H_i and (S_i, 0, 0), S_i = sum_j gamma_j |grad W_ij|^2 (``wall`` =
+        rho_b B of :func:`wall_term`)."""
         xi = x[i]
-        ri = rho0[i]
         G = V(s(0.0), s(0.0), s(0.0))
         H = V(s(0.0), s(0.0), s(0.0))
         S = s(0.0)
         B = wall_gradient(i, x, xb, bnbr, bcount, vol_b, h, sigma)
-        rb = ri
-        if bcount[i] > 0:
-            nd = wall_sums(i, x, nbr, count, rho0, B, h, sigma)
-            rb = wall_density(ri, nd[0], nd[1], B, h)
         for n in range(count[i]):
             j = nbr[i, n]
             gw = kernel_grad(xi - x[j], h, sigma)
             G += (V0 * rho0[j]) * gw
             H += V0 * gw
             S += gamma[j] * wp.dot(gw, gw)
-        Gt = G + rb * B
+        Gt = G + wall[i]
         Ht = H + B
         return M(Gt[0], Gt[1], Gt[2], Ht[0], Ht[1], Ht[2], S, s(0.0), s(0.0))
 
@@ -155,6 +152,7 @@ def build(s):
         bnbr: wp.array2d(dtype=wp.int32),
         bcount: wp.array(dtype=wp.int32),
         vol_b: wp.array(dtype=s),
+        wall: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         V0: s,
@@ -162,9 +160,10 @@ def build(s):
         sigma: s,
         factor_out: wp.array(dtype=s),
     ):
+        """1 / D_i (the module docstring; ``wall`` from :func:`wall_term`)."""
         i = wp.tid()
-        sums = factor_sums(i, x, nbr, count, xb, bnbr, bcount, vol_b, rho0, gamma, V0, h,
-                           sigma)
+        sums = factor_sums(i, x, nbr, count, xb, bnbr, bcount, vol_b, wall, rho0, gamma, V0,
+                           h, sigma)
         m_i = V0 * rho0[i]
         D = gamma[i] * wp.dot(sums[0], sums[1]) + V0 * m_i * sums[2, 0]
         f = s(0.0)
