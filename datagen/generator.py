@@ -205,6 +205,38 @@ def body_frame(sample: Sample, t: torch.Tensor) -> tuple[np.ndarray | None,
     return torch.cat(xs)[idx].numpy(), torch.cat(vs)[idx].numpy()
 
 
+def _initial_state(sample: Sample, device: str) -> tm.State:
+    state = sample.scene.initial_state(device=device)
+    if sample.initial_velocity is not None:
+        state = state.replace(v=torch.as_tensor(sample.initial_velocity, dtype=state.dtype,
+                                                device=state.device))
+    return state
+
+
+def _write_frame(sample: Sample, writer: tio.TrajectoryWriter, state: tm.State, t: int,
+                 active_count: int | None) -> None:
+    """Check frame ``t`` of ``state`` (:class:`BlowUp` if it is bad) and write it."""
+    x = state.x.detach().cpu().numpy()
+    v = state.v.detach().cpu().numpy()
+    a = state.alpha.detach().cpu().numpy()
+    _check_frame(x, v, a, sample.scene, t, active_count)
+    bx, bv = body_frame(sample, state.t)
+    act = sample.actuation
+    extras = None if act is None else {"action": act.action[t],
+                                       "body_state": act.body_state[t]}
+    writer.write_frame(x, v, a, body_x=bx, body_v=bv, extras=extras,
+                       active_count=active_count)
+
+
+def _diagnostics(vol0: np.ndarray, state: tm.State, iters: list[int]) -> dict[str, Any]:
+    """Per-phase volume drift of the phases present at t = 0, mean pressure iterations."""
+    vol1 = state.phase_volume().cpu().numpy()
+    used = vol0 > 0
+    drift = float(np.max(np.abs(vol1[used] - vol0[used]) / vol0[used])) if used.any() else 0.0
+    return {"phase_volume_drift": drift,
+            "mean_density_iterations": float(np.mean(iters)) if iters else 0.0}
+
+
 def simulate_into(sample: Sample, writer: tio.TrajectoryWriter, frames: int, write_every: int,
                   device: str) -> dict[str, Any]:
     """Run the scene, writing ``frames`` frames (every ``write_every`` steps) to ``writer``.
@@ -214,33 +246,17 @@ def simulate_into(sample: Sample, writer: tio.TrajectoryWriter, frames: int, wri
     parks the other rows). Returns diagnostics (per-phase volume drift of the phases
     present at t = 0, pressure iterations).
     """
-    scene = sample.scene
-    state = scene.initial_state(device=device)
-    if sample.initial_velocity is not None:
-        state = state.replace(v=torch.as_tensor(sample.initial_velocity, dtype=state.dtype,
-                                                device=state.device))
+    state = _initial_state(sample, device)
     vol0 = state.phase_volume().cpu().numpy()
     iters = []
-    act = sample.actuation
     for t in range(frames):
         if t:
             for _ in range(write_every):
                 state = tm.step(state)
                 iters.append(state.info.get("density_iterations", 0))
-        x = state.x.detach().cpu().numpy()
-        v = state.v.detach().cpu().numpy()
-        a = state.alpha.detach().cpu().numpy()
-        n = state.active_count if scene.emitters else None
-        _check_frame(x, v, a, scene, t, n)
-        bx, bv = body_frame(sample, state.t)
-        extras = None if act is None else {"action": act.action[t],
-                                           "body_state": act.body_state[t]}
-        writer.write_frame(x, v, a, body_x=bx, body_v=bv, extras=extras, active_count=n)
-    vol1 = state.phase_volume().cpu().numpy()
-    used = vol0 > 0
-    drift = float(np.max(np.abs(vol1[used] - vol0[used]) / vol0[used])) if used.any() else 0.0
-    return {"phase_volume_drift": drift,
-            "mean_density_iterations": float(np.mean(iters)) if iters else 0.0}
+        _write_frame(sample, writer, state, t,
+                     state.active_count if sample.scene.emitters else None)
+    return _diagnostics(vol0, state, iters)
 
 
 def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
@@ -260,13 +276,7 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
     from torchmix import batch as tb
 
     n = len(samples)
-    states = []
-    for sample in samples:
-        st = sample.scene.initial_state(device=device)
-        if sample.initial_velocity is not None:
-            st = st.replace(v=torch.as_tensor(sample.initial_velocity, dtype=st.dtype,
-                                              device=st.device))
-        states.append(st)
+    states = [_initial_state(sample, device) for sample in samples]
     vol0 = [st.phase_volume().cpu().numpy() for st in states]
     iters: list[list[int]] = [[] for _ in range(n)]
     results: list[Any] = [None] * n
@@ -302,33 +312,15 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
         split = bs.split()
         failed: dict[int, Exception] = {}
         for b, i in enumerate(alive):
-            st = split[b]
-            x = st.x.detach().cpu().numpy()
-            v = st.v.detach().cpu().numpy()
-            a = st.alpha.detach().cpu().numpy()
             try:
-                _check_frame(x, v, a, samples[i].scene, t, None)
+                _write_frame(samples[i], writers[i], split[b], t, None)
             except BlowUp as e:
                 failed[b] = e
-                continue
-            act = samples[i].actuation
-            bx, bv = body_frame(samples[i], st.t)
-            extras = None if act is None else {"action": act.action[t],
-                                               "body_state": act.body_state[t]}
-            writers[i].write_frame(x, v, a, body_x=bx, body_v=bv, extras=extras,
-                                   active_count=None)
         if failed:
             bs = drop(failed, split)
     if alive:
         for b, st in enumerate(bs.split()):
-            i = alive[b]
-            vol1 = st.phase_volume().cpu().numpy()
-            used = vol0[i] > 0
-            drift = (float(np.max(np.abs(vol1[used] - vol0[i][used]) / vol0[i][used]))
-                     if used.any() else 0.0)
-            results[i] = {"phase_volume_drift": drift,
-                          "mean_density_iterations": (float(np.mean(iters[i])) if iters[i]
-                                                      else 0.0)}
+            results[alive[b]] = _diagnostics(vol0[alive[b]], st, iters[alive[b]])
     return results
 
 
