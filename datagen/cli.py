@@ -57,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "cuda:0,cuda:1 (default: auto)")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, spread round-robin over the devices; more than "
-                        "one per GPU runs small scenes concurrently (default: one per device)")
+                        "one per GPU runs small scenes concurrently, time-sliced unless "
+                        "CUDA MPS runs (default: one per device)")
     p.add_argument("--batch", type=int, default=1, metavar="N",
                    help="each worker advances N scenes together with the batched solver "
                         "(torchmix.batch: one set of kernel launches per step for all N); "
@@ -65,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "bound (on a CPU it gains little or is slower). The dataset is "
                         "identical to --batch 1 (default). Scenes the batch cannot take "
                         "(emitters, e.g. pouring) run alone; a blown-up scene is re-drawn "
-                        "alone")
+                        "alone. Its pressure solves run as captured Warp graphs on a CPU, "
+                        "and on CUDA with TORCHMIX_GRAPHS=1 (not yet measured there)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local processes (default) or Ray tasks (one per shard; needs the "
                         "ray extra)")

@@ -1,5 +1,7 @@
 """CPU/GPU timing of the batched solver: ms per step and per scene-step for B tiny
-scenes, against stepping the same scenes one by one, and the kernel launches per step.
+scenes with the pressure solves as captured graphs and eagerly (one host check per
+Jacobi iteration), against stepping the same scenes one by one; host kernel launches
+per step of the eager batched step.
 
     python scripts/bench_batch.py [--device cpu] [--steps 50] [--sizes 1 4 16] [--spacing 0.05]
 """
@@ -52,19 +54,27 @@ def main() -> None:
         launches[0] += 1
         return real(*a, **k)
 
-    for B in args.sizes:
-        scs = tiny_scenes(B, args.spacing)
+    def batched(scs, graphs: bool) -> tuple[float, float, list]:
+        tb.USE_GRAPHS = graphs
         batch = tb.BatchedScene.from_scenes(scs)
-        bs = tb.rollout(batch.initial_state(device=dev), 5)  # warm up / compile
+        bs = tb.rollout(batch.initial_state(device=dev), 5)  # warm up / compile / capture
         sync()
         ops.launch = counting
         launches[0] = 0
         t0 = time.perf_counter()
         bs = tb.rollout(bs, args.steps)
         sync()
-        dt_b = (time.perf_counter() - t0) / args.steps
+        dt = (time.perf_counter() - t0) / args.steps
         ops.launch = real
-        per_step_launches = launches[0] / args.steps
+        solver = tb._solver_for(batch, bs.x.device, bs.x.dtype)
+        if graphs and not solver._graphs:
+            print("  (graph capture unavailable here: the graphs row ran eagerly)")
+        return dt, launches[0] / args.steps, bs.info
+
+    for B in args.sizes:
+        scs = tiny_scenes(B, args.spacing)
+        dt_e, per_step_launches, info = batched(scs, False)
+        dt_g, _, _ = batched(scs, True)
         alone = [tm.rollout(sc.initial_state(device=dev), 5)[0] for sc in scs]
         sync()
         t0 = time.perf_counter()
@@ -72,10 +82,13 @@ def main() -> None:
             alone = [tm.step(s) for s in alone]
         sync()
         dt_a = (time.perf_counter() - t0) / args.steps
-        n = batch.capacity
-        print(f"B={B:3d} N={n:6d}  batched {1e3 * dt_b:8.2f} ms/step "
-              f"{1e3 * dt_b / B:7.3f} ms/scene-step ({per_step_launches:.0f} launches/step) | "
-              f"one by one {1e3 * dt_a:8.2f} ms/step {1e3 * dt_a / B:7.3f} ms/scene-step")
+        n = sum(sc.initial_state().x.shape[0] for sc in scs)
+        its = max(i["density_iterations"] + i["divergence_iterations"] for i in info)
+        print(f"B={B:3d} N={n:6d} | batched, graphs {1e3 * dt_g:8.2f} ms/step "
+              f"{1e3 * dt_g / B:7.3f} ms/scene-step | batched, eager {1e3 * dt_e:8.2f} ms/step "
+              f"({per_step_launches:.0f} host launches, {its} iterations of the slowest "
+              f"scene) | one by one {1e3 * dt_a:8.2f} ms/step {1e3 * dt_a / B:7.3f} "
+              f"ms/scene-step")
 
 
 if __name__ == "__main__":

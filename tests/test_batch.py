@@ -101,6 +101,46 @@ def test_batch_with_moving_body():
     assert bs.batch.scenes[0] is bs.batch.scenes[2]
 
 
+def _rollout_graphs(monkeypatch, scs, steps, graphs):
+    monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+    batch = tb.BatchedScene.from_scenes(scs)
+    bs = tb.rollout(batch.initial_state(dtype=torch.float64), steps)
+    return bs, tb._solver_for(batch, torch.device("cpu"), torch.float64)
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm):
+    """The pressure solves captured as Warp graphs (device-side loop, CPU capture here)
+    give the floats and iteration counts of the eager solves, moving bodies included."""
+    g = scenes.gears(2, spacing=0.04, tank=(0.8, 0.5), omega=4.0, warm_start=warm)
+    d = scenes.dam_break(2, densities=(1000.0, 1200.0, 1500.0), spacing=0.04,
+                         container=(0.6, 0.5), column=(0.3, 0.3), dt=g.dt, Cm=0.002,
+                         warm_start=warm)
+    a, sa = _rollout_graphs(monkeypatch, [d, g], 10, True)
+    b, sb = _rollout_graphs(monkeypatch, [d, g], 10, False)
+    assert set(sa._graphs) == {("div", 0), ("den", int(warm))}  # captured, and used
+    assert not sb._graphs
+    for name in ("x", "v", "alpha", "accel") + (("kappa",) if warm else ()):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert a.info == b.info
+    assert max(i["density_iterations"] for i in a.info) > 1
+
+
+@pytest.mark.parametrize("graphs", [False, True])
+def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs):
+    monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+    batch = tb.BatchedScene.from_scenes(_three_2d())
+    bs = tb.rollout(batch.initial_state(), 2)  # (graphs: captured by now)
+    v = bs.v.clone()
+    v[batch.rows(1).start + 5] = float("inf")  # (a NaN velocity gives error max(NaN, 0) = 0)
+    bad = tb.BatchedState(x=bs.x, v=v, alpha=bs.alpha, accel=bs.accel, t=bs.t, batch=batch)
+    with pytest.raises(SimulationError, match=r"pressure solve produced non-finite values "
+                                              r"in scene 1 ") as err:
+        tb.step(bad)
+    assert err.value.scenes == [1]
+    tb.step(bs)  # the solver is still good for finite states
+
+
 def test_batch_launches_do_not_grow_with_b(monkeypatch):
     """One step of B scenes issues the same kernel launches whatever B (the pressure
     iterations of the slowest scene)."""

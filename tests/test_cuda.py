@@ -86,3 +86,27 @@ def test_cuda_batch_matches_alone():
         for name in ("x", "v", "alpha"):
             d = (getattr(s, name) - getattr(o, name)).abs().max().item()
             assert d <= 1e-9, f"scene {b} {name} differs by {d}"
+
+
+@requires_cuda
+def test_cuda_batch_graphs_equal_eager(monkeypatch):
+    """The batched pressure solves as CUDA graphs with a conditional while node
+    (``USE_GRAPHS = True``) replay the eager solves: same floats, same iterations."""
+    from test_batch import _three_2d
+
+    from torchmix import batch as tb
+
+    def run(graphs):
+        monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+        batch = tb.BatchedScene.from_scenes(_three_2d(warm_start=True))
+        bs = tb.rollout(batch.initial_state(device="cuda", dtype=torch.float64), 12)
+        return bs, tb._solver_for(batch, torch.device("cuda", torch.cuda.current_device()),
+                                  torch.float64)
+
+    a, sa = run(True)
+    b, sb = run(False)
+    assert set(sa._graphs) == {("div", 0), ("den", 1)} and not sb._graphs
+    for name in ("x", "v", "alpha", "accel", "kappa"):
+        d = (getattr(a, name) - getattr(b, name)).abs().max().item()
+        assert d <= 1e-12, f"{name} differs by {d}"
+    assert [i["density_iterations"] for i in a.info] == [i["density_iterations"] for i in b.info]

@@ -19,7 +19,11 @@ error (float64 sums over the scene id), a scene that meets its own stopping rule
 (``it >= min_iterations and err <= tol`` or ``it >= max_iterations``) is frozen (its
 velocities no longer change), and the batch iterates until all are frozen. Each scene
 thus runs exactly the iterations it runs alone, up to the rounding of the error sum
-(float64 here, the dtype of the state alone).
+(float64 here, the dtype of the state alone). The rule runs on the device
+(``kernels.batch.converge``), so a whole solve is a device-side loop: captured once as a
+Warp graph (``wp.capture_while``) and replayed every step where graphs are on
+(``USE_GRAPHS``: the CPU by default, CUDA with ``TORCHMIX_GRAPHS=1``), else run with one
+host read of the loop flag per iteration.
 
 Requirements on the scenes of one batch: same dim, spacing, support_factor, dt,
 solver ``"dfsph"``, warm_start, the mixture ``"dfmm"`` (or one phase), no emitters.
@@ -30,6 +34,8 @@ neighbour capacities) may differ. Gradients are not supported.
 
 from __future__ import annotations
 
+import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -48,6 +54,13 @@ from .solver import WARM_START_SCALE, SimulationError
 from .state import State
 
 __all__ = ["BatchedScene", "BatchedState", "BatchError", "step", "rollout"]
+
+
+# The pressure solves as captured Warp graphs: a device-side loop (wp.capture_while) with
+# no host round trip per iteration; same floats as the eager solve (it replays the same
+# launches). USE_GRAPHS None (TORCHMIX_GRAPHS unset or "auto"): on the CPU only, the
+# CUDA path being still unmeasured; True ("1"): CPU and CUDA; False ("0"): never.
+USE_GRAPHS: bool | None = {"1": True, "0": False}.get(os.environ.get("TORCHMIX_GRAPHS", "auto"))
 
 
 class BatchError(ValueError):
@@ -254,8 +267,6 @@ class BatchedSolver:
         bsid = np.concatenate([np.full(c, b) for b, c in enumerate(batch.bcounts)])
         t["sid"] = tab(sid, torch.int32)
         t["bsid"] = tab(bsid, torch.int32)
-        self.sid_long = t["sid"].long()
-        self.counts = np.asarray(batch.counts, np.float64)
         vols = []
         for b, sc in enumerate(scenes):
             x, v, _ = sc.boundary_state(torch.zeros((), dtype=torch.float64), device, dtype)
@@ -287,16 +298,25 @@ class BatchedSolver:
             lo.append(a)
             hi.append(b_)
         t["lo"], t["hi"] = tab(lo), tab(hi)
+        # the pressure solves' per-scene stopping rule, run on the device (converge)
         t["active"] = buf(B, dt=torch.int32)
         t["all_active"] = torch.ones(B, dtype=torch.int32, device=device)
-        self._active_host = torch.zeros(B, dtype=torch.int32)
-        if device.type == "cuda":
-            self._active_host = self._active_host.pin_memory()
-        self.tol = {True: np.array([sc.tol_divergence for sc in scenes]),
-                    False: np.array([sc.tol_density for sc in scenes])}
-        self.min_it = {True: np.ones(B, np.int64),
-                       False: np.array([sc.min_iterations for sc in scenes])}
-        self.max_it = np.array([sc.max_iterations for sc in scenes])
+        t["done"] = buf(B, dt=torch.int32)
+        t["it"] = buf(1, dt=torch.int32)
+        t["cond"] = buf(1, dt=torch.int32)
+        t["err_sum"] = buf(B, dt=torch.float64)
+        t["counts"] = tab(batch.counts, torch.float64)
+        t["tol_div"] = tab([sc.tol_divergence for sc in scenes], torch.float64)
+        t["tol_den"] = tab([sc.tol_density for sc in scenes], torch.float64)
+        t["min_div"] = tab(np.ones(B), torch.int32)
+        t["min_den"] = tab([sc.min_iterations for sc in scenes], torch.int32)
+        t["max_it"] = tab([sc.max_iterations for sc in scenes], torch.int32)
+        # per solve (0 divergence, 1 density): iterations, final error, 1 if not finite
+        t["stats"] = buf(2, 3, B, dt=torch.float64)
+        self._graphs: dict[Any, Any] = {}
+        self._capture_ok = True
+        self._capture_stream = None  # CUDA: captures run on a side stream
+        self._steps = 0
         self.body_scenes = [b for b, sc in enumerate(scenes) if sc.bodies]
 
         V = self.V
@@ -322,7 +342,7 @@ class BatchedSolver:
 
     # -- helpers ------------------------------------------------------------------
     def _op(self, kernel, inputs, outputs) -> tuple:
-        return ops.launch(kernel, self.N, inputs, outputs, stream=ops.warp_stream(self.device),
+        return ops.launch(kernel, self.N, inputs, outputs, stream=self._wp_stream(),
                           device=self.wp_device)
 
     def _stream_scope(self):
@@ -356,19 +376,67 @@ class BatchedSolver:
         err.scenes = [int(b) for b in bad]
         raise err
 
-    def _set_active(self, mask: np.ndarray) -> None:
-        self._active_host.copy_(torch.from_numpy(mask.astype(np.int32)))
-        self._t["active"].copy_(self._active_host, non_blocking=True)
+    def _wp_stream(self):
+        """The Warp stream launches go to: PyTorch's current one, or the capture stream
+        while a graph is being captured (None on the CPU)."""
+        if self._capture_stream is not None:
+            return self._capture_stream
+        return ops.warp_stream(self.device)
 
-    def _jacobi(self, v: torch.Tensor, out: torch.Tensor, divergence: bool, g: dict,
-                warm: torch.Tensor | None) -> tuple[torch.Tensor, np.ndarray, np.ndarray,
-                                                     torch.Tensor | None]:
-        """The batched DFSPH Jacobi solve, converging per scene (see the module doc)."""
+    def _graphs_on(self) -> bool:
+        if USE_GRAPHS is None:
+            return self.device.type == "cpu"
+        return bool(USE_GRAPHS)
+
+    def _graphed(self, key: Any, run) -> None:
+        """Run ``run`` (Warp launches on persistent buffers only) as a captured graph,
+        replayed on later calls; eagerly on the first step (it loads the kernels), when
+        graphs are off (``USE_GRAPHS``), or where this Warp / driver cannot capture (CPU
+        captures need a recent Warp, conditional CUDA graph nodes CUDA 12.4)."""
+        on = self._graphs_on()
+        graph = self._graphs.get(key) if on else None
+        if graph is None and on and self._capture_ok and self._steps > 0:
+            graph = self._capture(run)
+            if graph is not None:
+                self._graphs[key] = graph
+        if graph is None:
+            run()
+        elif self.device.type == "cuda":
+            wp.capture_launch(graph, stream=self._wp_stream())
+        else:
+            wp.capture_launch(graph)
+
+    def _capture(self, run):
+        if self.device.type == "cuda":
+            # the legacy default stream cannot be captured: capture on a side stream (the
+            # graph is then launched on PyTorch's current stream, in its order)
+            side = wp.Stream(self.wp_device)
+            cap = wp.ScopedCapture(stream=side)
+        else:
+            side, cap = None, wp.ScopedCapture(device=self.wp_device)
+        try:
+            with ops.capturing(), cap:
+                self._capture_stream = side
+                run()
+            return cap.graph
+        except Exception as exc:  # noqa: BLE001 - any failure: fall back to eager solves
+            self._capture_ok = False
+            warnings.warn(f"torchmix.batch: cannot capture the pressure solve as a graph on "
+                          f"{self.device} ({type(exc).__name__}: {exc}); it runs with one host "
+                          "check per iteration instead", RuntimeWarning, stacklevel=3)
+            return None
+        finally:
+            self._capture_stream = None
+
+    def _jacobi(self, out: torch.Tensor, divergence: bool, g: dict,
+                warm: torch.Tensor | None) -> torch.Tensor | None:
+        """The batched DFSPH Jacobi solve on ``out`` (in place), converging per scene (see
+        the module doc); iterations and errors land in ``stats[0 if divergence else 1]``.
+        Returns the accumulated kappa of a warm-started density solve (else None)."""
         t, kp, kb = self._t, self.kp, self.kb
-        B, dt = self.B, self.dt
-        tol, min_it, max_it = self.tol[divergence], self.min_it[divergence], self.max_it
+        dt = self.dt
         press = [g["x"], g["nbr"], g["count"], g["wall"]]  # apply_pressure's geometry
-        kap_in = [g["x"], None, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"],
+        kap_in = [g["x"], out, g["nbr"], g["count"], g["xb"], g["vb"], g["bnbr"],
                   g["bcount"], g["vol_b"], g["rho_hat"], g["factor"], self.V0, self.h,
                   self.sigma, dt]
         ksum = None
@@ -378,48 +446,51 @@ class BatchedSolver:
             ksum.zero_()
             accumulate = 1
             if warm is not None:
-                kap_in[1] = v
                 _, e0 = self._op(kp.kappa, kap_in + [0], [t["kappa"], t["err"]])
                 self._op(kp.warm_kappa, [warm, e0, WARM_START_SCALE], [ksum])
                 self._op(kb.apply_pressure, press + [
                     g["rho0"], g["gamma"], ksum, self.V0, self.h, self.sigma, dt, t["sid"],
-                    t["all_active"], 0, v], [out, ksum])
-                v = out
-        done = np.zeros(B, bool)
-        its = np.zeros(B, np.int64)
-        errs = np.zeros(B)
-        it = 0
-        self._set_active(~done)
-        while True:
-            kap_in[1] = v
+                    t["all_active"], 0, out], [out, ksum])
+        tag = "div" if divergence else "den"
+        stats = t["stats"][0 if divergence else 1]
+        rule = [t["err_sum"], t["counts"], t[f"tol_{tag}"], t[f"min_{tag}"], t["max_it"],
+                t["it"], t["done"], t["active"], stats]
+
+        def kappa_and_check() -> None:
             # converged scenes are skipped (kappa = error = 0 there)
-            kappa, err_t = self._op(kb.kappa, kap_in + [int(divergence), t["sid"],
-                                                        t["active"]],
-                                    [t["kappa"], t["err"]])
-            sums = torch.zeros(B, dtype=torch.float64, device=self.device).index_add_(
-                0, self.sid_long, err_t.double())
-            e = sums.cpu().numpy() / np.maximum(self.counts, 1)  # the host sync
-            live = ~done
-            if not np.isfinite(e[live]).all():
-                bad = [int(b) for b in np.nonzero(live & ~np.isfinite(e))[0]]
-                err = SimulationError(
-                    "the pressure solve produced non-finite values in "
-                    f"{', '.join(self._name(b) for b in bad)}; reduce Scene.dt")
-                err.scenes = bad
-                raise err
-            stop = live & (((it >= min_it) & (e <= tol)) | (it >= max_it))
-            its[stop], errs[stop] = it, e[stop]
-            done |= stop
-            if done.all():
-                break
-            if stop.any():
-                self._set_active(~done)
+            self._op(kb.kappa, kap_in + [int(divergence), t["sid"], t["active"]],
+                     [t["kappa"], t["err"], t["err_sum"]])
+            ops.launch(kb.converge, 1, rule, [t["cond"]], stream=self._wp_stream(),
+                       device=self.wp_device)
+
+        def iteration() -> None:
             self._op(kb.apply_pressure, press + [
-                g["rho0"], g["gamma"], kappa, self.V0, self.h, self.sigma, dt, t["sid"],
-                t["active"], accumulate, v], [out, t["kappa_sum"]])
-            v = out
-            it += 1
-        return v, its, errs, ksum
+                g["rho0"], g["gamma"], t["kappa"], self.V0, self.h, self.sigma, dt, t["sid"],
+                t["active"], accumulate, out], [out, t["kappa_sum"]])
+            kappa_and_check()
+
+        def solve() -> None:
+            ops.launch(kb.solve_reset, self.B, [], [t["err_sum"], t["it"], t["done"],
+                                                    t["active"], stats],
+                       stream=self._wp_stream(), device=self.wp_device)
+            kappa_and_check()
+            wp.capture_while(self._w["cond"], iteration, stream=self._wp_stream())
+
+        self._graphed((tag, accumulate), solve)
+        return ksum
+
+    def _solve_results(self) -> np.ndarray:
+        """stats [2, 3, B] on the host (the step's one sync after the health check);
+        raises SimulationError for scenes whose pressure solve went non-finite."""
+        st = self._t["stats"].cpu().numpy()
+        bad = np.nonzero(st[:, 2].any(0))[0]
+        if len(bad):
+            err = SimulationError(
+                "the pressure solve produced non-finite values in "
+                f"{', '.join(self._name(int(b)) for b in bad)}; reduce Scene.dt")
+            err.scenes = [int(b) for b in bad]
+            raise err
+        return st
 
     # -- the step -----------------------------------------------------------------
     def step(self, state: BatchedState) -> BatchedState:
@@ -479,7 +550,8 @@ class BatchedSolver:
                      wall=wall)
             # 3. divergence solve
             t["v_div"].copy_(v)
-            v_div, it_div, err_div, _ = self._jacobi(t["v_div"], t["v_div"], True, g, None)
+            v_div = t["v_div"]
+            self._jacobi(v_div, True, g, None)
             # 4. non-pressure accelerations
             (tau,) = self._op(kb.drift_stress, [alpha, accel, rho0, t["rho_k"], t["sid"],
                                                 t["gravity"], t["Cm"], t["mix"]], [t["tau"]])
@@ -489,7 +561,8 @@ class BatchedSolver:
             ], [t["v_star"]])
             # 5. density solve
             warm = state.kappa if self.warm else None
-            v_new, it_den, err_den, ksum = self._jacobi(v_star, v_star, False, g, warm)
+            ksum = self._jacobi(v_star, False, g, warm)
+            v_new = v_star
             # 6. advect
             x_new, accel_new = self._op(kf.advect, [x, v, v_new, dt],
                                         [t["x_new"], t["accel_new"]])
@@ -498,10 +571,12 @@ class BatchedSolver:
                 x, alpha, accel_new, nbr, count, rho_hat, rho0, t["rho_k"], t["sid"],
                 t["gravity"], t["Cm"], t["Dm"], t["mix"], V0, h, sigma, dt,
             ], [t["alpha_new"], t["guard"]])[:1]
-            info = [{"density_iterations": int(it_den[b]),
-                     "divergence_iterations": int(it_div[b]),
-                     "density_error": float(err_den[b]),
-                     "divergence_error": float(err_div[b])} for b in range(self.B)]
+            st = self._solve_results()
+            self._steps += 1
+            info = [{"density_iterations": int(st[1, 0, b]),
+                     "divergence_iterations": int(st[0, 0, b]),
+                     "density_error": float(st[1, 1, b]),
+                     "divergence_error": float(st[0, 1, b])} for b in range(self.B)]
             return BatchedState(
                 x=x_new[:, :D].clone(), v=v_new[:, :D].clone(), alpha=alpha_new.clone(),
                 accel=accel_new[:, :D].clone(), t=state.t + dt, batch=batch,

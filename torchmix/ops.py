@@ -42,6 +42,7 @@ Under ``torch.compile`` a step runs with graph breaks around each launch.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from collections.abc import Sequence
@@ -127,6 +128,22 @@ _CMDS_MAX = 4096
 _CACHE_ON = os.environ.get("TORCHMIX_LAUNCH_CACHE", "1") != "0"
 
 
+# inside a graph capture every launch goes through wp.launch, which Warp records (a
+# replayed command would bypass the CPU capture's recorder)
+_CAPTURING = 0
+
+
+@contextlib.contextmanager
+def capturing():
+    """Launches of this block are plain ``wp.launch`` calls (for ``wp.ScopedCapture``)."""
+    global _CAPTURING
+    _CAPTURING += 1
+    try:
+        yield
+    finally:
+        _CAPTURING -= 1
+
+
 def _key(v) -> Any:
     if isinstance(v, torch.Tensor):
         if not v.is_contiguous():  # its view would be a temporary copy: never cached
@@ -151,7 +168,7 @@ def _size(dim) -> int:
 
 
 def _fast_launch(kernel, dim, spec, values, device, stream) -> None:
-    if not _CACHE_ON or not _size(dim):  # (wp.launch records nothing for 0 threads)
+    if not _CACHE_ON or _CAPTURING or not _size(dim):  # (no record for 0 threads)
         wp.launch(kernel, dim=dim, inputs=_args(spec, values),
                   device=device if stream is None else None, stream=stream)
         return

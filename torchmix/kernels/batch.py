@@ -142,17 +142,21 @@ def build(s):
         active: wp.array(dtype=wp.int32),
         kappa_out: wp.array(dtype=s),
         err_out: wp.array(dtype=s),
+        err_sum: wp.array(dtype=wp.float64),
     ):
         """dfsph.kappa for the particles of active scenes; 0 (kappa and error) for the
-        others (their solve is over: nothing reads them)."""
+        others (their solve is over: nothing reads them). Adds each particle's error to
+        its scene's float64 ``err_sum`` (read and cleared by :func:`converge`)."""
         i = wp.tid()
         e = s(0.0)
         kap = s(0.0)
-        if active[sid[i]] != 0:
+        b = sid[i]
+        if active[b] != 0:
             ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
                              dfsph_factor, V0, h, sigma, dt, divergence)
             kap = ke[0]
             e = ke[1]
+            wp.atomic_add(err_sum, b, wp.float64(e))
         kappa_out[i] = kap
         err_out[i] = e
 
@@ -278,8 +282,76 @@ def build(s):
 
     return SimpleNamespace(neighbor_list=neighbor_list, mixture_props=mixture_props,
                            density=density, kappa=kappa, apply_pressure=apply_pressure,
+                           solve_reset=solve_reset, converge=converge,
                            drift_stress=drift_stress, nonpressure=nonpressure,
                            phase_exchange=phase_exchange, M=M)
+
+
+# -- the per-scene stopping rule of the pressure solves, on the device ---------------
+# One thread walks the B scenes (B is at most a few hundred), so the decisions are
+# deterministic and a solve needs no host round trip per iteration: under a CUDA graph
+# the whole Jacobi loop is one wp.capture_while on ``cond``.
+
+
+@wp.kernel
+def solve_reset(
+    err_sum: wp.array(dtype=wp.float64),
+    it: wp.array(dtype=wp.int32),
+    done: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    stats: wp.array2d(dtype=wp.float64),
+):
+    """Start a solve: every scene live and active, iteration 0, sums and stats 0."""
+    b = wp.tid()
+    err_sum[b] = wp.float64(0.0)
+    done[b] = 0
+    active[b] = 1
+    stats[0, b] = wp.float64(0.0)
+    stats[1, b] = wp.float64(0.0)
+    stats[2, b] = wp.float64(0.0)
+    if b == 0:
+        it[0] = 0
+
+
+@wp.kernel
+def converge(
+    err_sum: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+    tol: wp.array(dtype=wp.float64),
+    min_it: wp.array(dtype=wp.int32),
+    max_it: wp.array(dtype=wp.int32),
+    it: wp.array(dtype=wp.int32),
+    done: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    stats: wp.array2d(dtype=wp.float64),
+    cond: wp.array(dtype=wp.int32),
+):
+    """After iteration ``it[0]``'s kappa: each live scene's mean error ``err_sum / count``;
+    a scene meeting its rule (``it >= min_it and err <= tol`` or ``it >= max_it``), or
+    whose error is not finite, stops: ``done = 1``, ``active = 0``, ``stats[0] = it``,
+    ``stats[1] = err``, ``stats[2] = 1`` if not finite. Clears the sums, counts the
+    iteration, and sets ``cond[0]`` to 1 while a scene is live (dim = 1)."""
+    k = it[0]
+    live = int(0)
+    for b in range(err_sum.shape[0]):
+        if done[b] == 0:
+            e = err_sum[b] / wp.max(counts[b], wp.float64(1.0))
+            finite = wp.isfinite(e)
+            if (not finite) or (k >= min_it[b] and e <= tol[b]) or k >= max_it[b]:
+                done[b] = 1
+                active[b] = 0
+                stats[0, b] = wp.float64(k)
+                stats[1, b] = e
+                if not finite:
+                    stats[2, b] = wp.float64(1.0)
+            else:
+                live = live + 1
+        err_sum[b] = wp.float64(0.0)
+    it[0] = k + 1
+    if live > 0:
+        cond[0] = 1
+    else:
+        cond[0] = 0
 
 
 F32 = build(wp.float32)
