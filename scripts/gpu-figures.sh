@@ -3,8 +3,10 @@
 #
 #   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
 #
-# Sections: tests bench cache grad table reproduce batch datagen gns-data gns-train gns-eval
-# (batch: scripts/bench_batch.py, batched scenes vs one at a time, BATCH_SIZES)
+# Sections: tests bench cache grad table reproduce batch datagen gen-sweep gns-data gns-train
+# gns-eval (batch: scripts/bench_batch.py, batched scenes with graph and eager solves vs one
+# at a time, BATCH_SIZES; gen-sweep: the generator's throughput on GEN_N mix2d trajectories
+# for each of GEN_CONFIGS, "WORKERSxBATCH" with a trailing g for TORCHMIX_GRAPHS=1)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
@@ -81,6 +83,17 @@ sec_batch() {
     --sizes ${BATCH_SIZES:-1 8 32 128}
 }
 
+sec_gen-sweep() {
+  local cfg w b g
+  for cfg in ${GEN_CONFIGS:-1x64 1x128 1x128g 2x64g}; do
+    g=0; case $cfg in *g) g=1; cfg=${cfg%g};; esac
+    w=${cfg%x*}; b=${cfg#*x}
+    step 400 env TORCHMIX_GRAPHS=$g $PY -m datagen mix2d --out "$OUT/sweep-$cfg-g$g" \
+      --device "$DEVICE" --workers "$w" --batch "$b" --no-previews \
+      --set splits.train=${GEN_N:-128} --set splits.valid=0 --set splits.test=0
+  done
+}
+
 sec_datagen() {
   # concurrent workers, unbatched: 1 and 8 processes on the GPU
   step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 \
@@ -135,8 +148,8 @@ sec_gns-eval() {
     --device "$DEVICE" --trajectories "${BENCH_TRAJECTORIES:-4}"
 }
 
-ALL="tests bench cache grad table reproduce batch datagen gns-data gns-train gns-eval"
-[ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { sed -n 2,13p "$0"; exit 0; }
+ALL="tests bench cache grad table reproduce batch datagen gen-sweep gns-data gns-train gns-eval"
+[ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { awk 'NR > 1 && !/^#/ {exit} NR > 1' "$0"; exit 0; }
 nvidia-smi -L 2>/dev/null
 for s in ${@:-$ALL}; do
   case " $ALL " in *" $s "*) ;; *) echo "unknown section $s (one of: $ALL)"; exit 2;; esac
