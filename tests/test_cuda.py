@@ -90,23 +90,32 @@ def test_cuda_batch_matches_alone():
 
 @requires_cuda
 def test_cuda_batch_graphs_equal_eager(monkeypatch):
-    """The batched pressure solves as CUDA graphs with a conditional while node
-    (``USE_GRAPHS = True``) replay the eager solves: same floats, same iterations."""
+    """The batched pressure solves as CUDA graphs with a conditional while node and the
+    body motions as a torch CUDA graph (``USE_GRAPHS = True``) replay the eager step:
+    same floats, same iterations (warm start, a rotating gear)."""
     from test_batch import _three_2d
 
     from torchmix import batch as tb
+    from torchmix import scenes
 
-    def run(graphs):
+    gear = scenes.gears(2, spacing=0.04, tank=(0.8, 0.5), omega=4.0, warm_start=True)
+    dam = scenes.dam_break(2, densities=(1000.0, 1200.0), spacing=0.04, container=(0.6, 0.5),
+                           column=(0.3, 0.3), dt=gear.dt, Cm=0.002, warm_start=True)
+
+    def run(graphs, scs):
         monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
-        batch = tb.BatchedScene.from_scenes(_three_2d(warm_start=True))
+        batch = tb.BatchedScene.from_scenes(scs)
         bs = tb.rollout(batch.initial_state(device="cuda", dtype=torch.float64), 12)
         return bs, tb._solver_for(batch, torch.device("cuda", torch.cuda.current_device()),
                                   torch.float64)
 
-    a, sa = run(True)
-    b, sb = run(False)
-    assert set(sa._graphs) == {("div", 0), ("den", 1)} and not sb._graphs
-    for name in ("x", "v", "alpha", "accel", "kappa"):
-        d = (getattr(a, name) - getattr(b, name)).abs().max().item()
-        assert d <= 1e-12, f"{name} differs by {d}"
-    assert [i["density_iterations"] for i in a.info] == [i["density_iterations"] for i in b.info]
+    for group in (_three_2d(warm_start=True), [gear, dam]):
+        a, sa = run(True, group)
+        b, sb = run(False, group)
+        assert set(sa._graphs) == {("div", 0), ("den", 1)} and not sb._graphs
+        assert (sa._body_graph is not None) == (group[0] is gear)  # captured where bodies
+        for name in ("x", "v", "alpha", "accel", "kappa"):
+            d = (getattr(a, name) - getattr(b, name)).abs().max().item()
+            assert d <= 1e-12, f"{name} differs by {d}"
+        assert [i["density_iterations"] for i in a.info] == \
+            [i["density_iterations"] for i in b.info]

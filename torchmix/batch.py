@@ -316,6 +316,8 @@ class BatchedSolver:
         self._graphs: dict[Any, Any] = {}
         self._capture_ok = True
         self._capture_stream = None  # CUDA: captures run on a side stream
+        self._body_graph = None  # CUDA: the body motions as a torch CUDA graph
+        self._body_capture_ok = True
         self._steps = 0
         self.body_scenes = [b for b, sc in enumerate(scenes) if sc.bodies]
 
@@ -428,6 +430,56 @@ class BatchedSolver:
         finally:
             self._capture_stream = None
 
+    def _place_bodies(self, times: torch.Tensor) -> None:
+        """The moving bodies' particles at the scenes' ``times`` [B] into xb, vb."""
+        batch, D, xb, vb = self.batch, self.D, self._t["xb"], self._t["vb"]
+        for b in self.body_scenes:
+            sc = batch.scenes[b]
+            r0 = batch.bstarts[b] + sc.boundary.count
+            for body in sc.bodies:
+                bx, bv = body.evaluate(times[b], self.dtype)
+                xb[r0:r0 + body.count, :D] = bx[:, :D]
+                vb[r0:r0 + body.count, :D] = bv[:, :D]
+                r0 += body.count
+
+    def _bodies(self, times: torch.Tensor) -> None:
+        """:meth:`_place_bodies`; on CUDA with graphs on, replayed as one captured CUDA
+        graph of its torch ops (a few dozen small kernels per body otherwise launched
+        from Python every step; the replay runs the same kernels, so the same floats)."""
+        if self.device.type != "cuda" or not self._graphs_on() or not self._body_capture_ok:
+            self._place_bodies(times)
+            return
+        if self._body_graph is None and self._steps > 0:
+            try:
+                self._body_graph = self._capture_bodies(times)
+            except Exception as exc:  # noqa: BLE001 - fall back to eager placement
+                self._body_capture_ok = False
+                warnings.warn(f"torchmix.batch: cannot capture the body motions as a CUDA "
+                              f"graph ({type(exc).__name__}: {exc}); evaluating them eagerly",
+                              RuntimeWarning, stacklevel=3)
+        if self._body_graph is None:
+            self._place_bodies(times)
+            return
+        self._t["t_body"].copy_(times)
+        self._body_graph.replay()
+
+    def _capture_bodies(self, times: torch.Tensor):
+        from . import bodies
+
+        self._t["t_body"] = times.detach().clone()
+        cur = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(cur)
+        with torch.cuda.stream(side):  # warm-up: constants cached, libraries initialised
+            self._place_bodies(self._t["t_body"])
+        cur.wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            self._place_bodies(self._t["t_body"])
+        # the graph reads the motions' cached constant tensors: keep them alive
+        self._body_refs = list(bodies._CONSTS.values())
+        return graph
+
     def _jacobi(self, out: torch.Tensor, divergence: bool, g: dict,
                 warm: torch.Tensor | None) -> torch.Tensor | None:
         """The batched DFSPH Jacobi solve on ``out`` (in place), converging per scene (see
@@ -480,7 +532,7 @@ class BatchedSolver:
         return ksum
 
     def _solve_results(self) -> np.ndarray:
-        """stats [2, 3, B] on the host (the step's one sync after the health check);
+        """stats [2, 3, B] on the host (read after the health check);
         raises SimulationError for scenes whose pressure solve went non-finite."""
         st = self._t["stats"].cpu().numpy()
         bad = np.nonzero(st[:, 2].any(0))[0]
@@ -512,14 +564,7 @@ class BatchedSolver:
             t["guard"].zero_()
             xb, vb = t["xb"], t["vb"]
             if self.body_scenes:
-                for b in self.body_scenes:
-                    sc = batch.scenes[b]
-                    r0 = batch.bstarts[b] + sc.boundary.count
-                    for body in sc.bodies:
-                        bx, bv = body.evaluate(state.t[b], self.dtype)
-                        xb[r0:r0 + body.count, :D] = bx[:, :D]
-                        vb[r0:r0 + body.count, :D] = bv[:, :D]
-                        r0 += body.count
+                self._bodies(state.t)
                 t["xbf"].copy_(xb)
                 self.bgrid.build(w["xbf"], float(h), groups=w["bsid"])
             # 1. neighbours (grouped by scene)
@@ -541,7 +586,6 @@ class BatchedSolver:
                                    [t["rho0"], t["gamma"]])
             rho_hat, _ = self._op(kb.density, geo + [V0, h, sigma, t["sid"], t["lo"], t["hi"]],
                                   [t["rho_hat"], t["health"]])
-            self._check_health()
             (wall,) = self._op(kp.wall_term, geo + [rho0, h, sigma], [t["wall"]])
             (factor,) = self._op(kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
                                  [t["factor"]])
@@ -571,6 +615,9 @@ class BatchedSolver:
                 x, alpha, accel_new, nbr, count, rho_hat, rho0, t["rho_k"], t["sid"],
                 t["gravity"], t["Cm"], t["Dm"], t["mix"], V0, h, sigma, dt,
             ], [t["alpha_new"], t["guard"]])[:1]
+            # the step's host syncs, at its end (a scene that failed ran on, bounded by
+            # its iteration limits; the health message names the first cause)
+            self._check_health()
             st = self._solve_results()
             self._steps += 1
             info = [{"density_iterations": int(st[1, 0, b]),
