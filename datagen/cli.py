@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "helps with many small scenes on a GPU, where a step is launch "
                         "bound (on a CPU it gains little or is slower). The dataset is "
                         "identical to --batch 1 (default). Scenes the batch cannot take "
-                        "(emitters, e.g. pouring) run alone; a blown-up scene is re-drawn "
+                        "(another dt or solver) run alone; a blown-up scene is re-drawn "
                         "alone. Its pressure solves run as captured Warp graphs on a CPU, "
                         "and on CUDA with TORCHMIX_GRAPHS=1 (not yet measured there)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",

@@ -270,7 +270,7 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
     frame check) is dropped from the batch and the others go on from the same step;
     its entry of the returned list is the exception (its writer then holds a partial
     trajectory: discard it), the others' entries are their diagnostics. The samples
-    must be batchable (same dim, spacing, dt; DFSPH; no emitters):
+    must be batchable (same dim, spacing, dt; DFSPH):
     :class:`torchmix.batch.BatchError` otherwise.
     """
     from torchmix import batch as tb
@@ -313,7 +313,8 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
         failed: dict[int, Exception] = {}
         for b, i in enumerate(alive):
             try:
-                _write_frame(samples[i], writers[i], split[b], t, None)
+                _write_frame(samples[i], writers[i], split[b], t,
+                             split[b].active_count if samples[i].scene.emitters else None)
             except BlowUp as e:
                 failed[b] = e
         if failed:
@@ -438,17 +439,14 @@ def generate_trajectory(recipe: Recipe, out: Path, task: Task, device: str = "cp
 
 def _batch_groups(samples: list[Sample]) -> tuple[list[list[int]], list[int]]:
     """Split samples into batchable groups (:class:`torchmix.batch.BatchedScene`) and the
-    rest: (groups of >= 2 indices, indices to run alone). Emitter scenes and scenes that
-    no group (nor a batch of their own) accepts (:class:`torchmix.batch.BatchError`)
-    run alone; so do groups of one (a batch of one gains nothing)."""
+    rest: (groups of >= 2 indices, indices to run alone). Scenes that no group (nor a
+    batch of their own) accepts (:class:`torchmix.batch.BatchError`) run alone; so do
+    groups of one (a batch of one gains nothing). Emitter scenes batch too."""
     from torchmix import batch as tb
 
     groups: list[list[int]] = []
     alone: list[int] = []
     for i, s in enumerate(samples):
-        if s.scene.emitters:
-            alone.append(i)
-            continue
         for g in groups:
             try:
                 tb.BatchedScene.from_scenes([samples[j].scene for j in (*g, i)])
@@ -475,8 +473,8 @@ def generate_group(recipe: Recipe, out: Path, tasks: list[Task], device: str = "
     records are those :func:`generate_trajectory` writes (the batched step equals each
     scene's own step).
 
-    Each task's first draw (attempt 0) is made here; emitter scenes and scenes the
-    batch cannot take run alone through :func:`generate_trajectory`. A batched draw that
+    Each task's first draw (attempt 0) is made here; scenes the batch cannot take run
+    alone through :func:`generate_trajectory`. A batched draw that
     blows up is logged as a rejection and re-drawn (attempt + 1 onwards) through
     :func:`generate_trajectory`. Returns, per task, its record or its
     :class:`GenerationError` (all draws blew up); the other tasks go on. A record's

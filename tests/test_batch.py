@@ -141,6 +141,31 @@ def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs):
     tb.step(bs)  # the solver is still good for finite states
 
 
+@pytest.mark.parametrize(("dtype", "warm"), [(torch.float64, True), (torch.float32, False)])
+def test_batch_with_emitters_matches_alone(dtype, warm):
+    """Pouring scenes in a batch: their unfilled rows are no one's neighbours and pass
+    through, the emitters fill them at the steps they would alone; bitwise as alone."""
+    p = scenes.pouring(2, spacing=SP, warm_start=warm)
+    p2 = scenes.pouring(2, spacing=SP, warm_start=warm, speed=1.0, radius=0.08, dt=p.dt)
+    d = scenes.dam_break(2, densities=(1000.0, 1300.0, 900.0), spacing=SP,
+                         container=(1.0, 0.6), column=(0.4, 0.4), dt=p.dt, warm_start=warm)
+    scs = [p, d, p2]
+    batch = tb.BatchedScene.from_scenes(scs)
+    b0 = batch.initial_state(dtype=dtype)
+    n0 = b0.active
+    assert n0[0] < p.capacity and n0[1] == d.capacity
+    bs, alone = _run_both(scs, 90, dtype)
+    assert bs.active[0] > n0[0] and bs.active[2] > n0[2]  # the emitters ran
+    _assert_same(bs, alone, 0.0)
+    for s, o in zip(alone, bs.split(), strict=True):
+        assert o.active_count == s.active_count
+        if warm:
+            assert torch.equal(s.kappa, o.kappa)
+    # the unfilled rows passed through untouched (parked where the scene put them)
+    r = slice(batch.starts[0] + bs.active[0], batch.rows(0).stop)
+    assert torch.equal(bs.x[r], b0.x[r]) and torch.equal(bs.v[r], b0.v[r])
+
+
 def test_batch_launches_do_not_grow_with_b(monkeypatch):
     """One step of B scenes issues the same kernel launches whatever B (the pressure
     iterations of the slowest scene)."""
@@ -169,8 +194,6 @@ def test_batch_errors():
         tb.BatchedScene.from_scenes([a, b.replace(dt=a.dt / 2)])
     with pytest.raises(tb.BatchError, match="dfsph"):
         tb.BatchedScene.from_scenes([a, b.replace(solver="iisph")])
-    with pytest.raises(tb.BatchError, match="emitters"):
-        tb.BatchedScene.from_scenes([scenes.pouring(2, spacing=SP)])
     batch = tb.BatchedScene.from_scenes([a, b])
     bs = batch.initial_state()
     x = bs.x.clone().requires_grad_(True)

@@ -119,3 +119,29 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
             assert d <= 1e-12, f"{name} differs by {d}"
         assert [i["density_iterations"] for i in a.info] == \
             [i["density_iterations"] for i in b.info]
+
+
+@requires_cuda
+def test_cuda_batch_with_emitters_matches_alone():
+    """Pouring scenes in a batch on the GPU: as alone (float64), emission included."""
+    from test_batch import SP
+
+    from torchmix import batch as tb
+    from torchmix import scenes
+
+    p = scenes.pouring(2, spacing=SP)
+    d = scenes.dam_break(2, densities=(1000.0, 1300.0), spacing=SP, container=(1.0, 0.6),
+                         column=(0.4, 0.4), dt=p.dt)
+    scs = [p, d]
+    bs = tb.BatchedScene.from_scenes(scs).initial_state(device="cuda", dtype=torch.float64)
+    n0 = bs.active[0]
+    alone = [sc.initial_state(device="cuda", dtype=torch.float64) for sc in scs]
+    for _ in range(60):
+        bs = tb.step(bs)
+        alone = [tm.step(s) for s in alone]
+    assert bs.active[0] > n0
+    for b, (s, o) in enumerate(zip(alone, bs.split(), strict=True)):
+        assert o.active_count == s.active_count
+        for name in ("x", "v", "alpha"):
+            d_ = (getattr(s, name) - getattr(o, name)).abs().max().item()
+            assert d_ <= 1e-9, f"scene {b} {name} differs by {d_}"

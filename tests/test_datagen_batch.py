@@ -23,8 +23,8 @@ TINY = ["--set", "splits.train=3", "--set", "splits.valid=1", "--set", "splits.t
         "--set", "simulation.frames=12", "--set", "simulation.write_every=2",
         "--set", "output.previews=0"]
 # 8 trajectories; with --batch 4 the first group (train 0-3) batches a moving body
-# (gear_stir) with three plain scenes; the second has two pouring scenes (emitters:
-# run alone) and two plain ones (batched)
+# (gear_stir) with three plain scenes; the second batches two pouring scenes
+# (emitters) with two plain ones
 MIX = ["--set", "splits.train=6", "--set", "families.gear_stir={weight=4.0}",
        "--set", "families.pouring={weight=4.0}"]
 TIMING = {"seconds"}  # record fields that depend on the run, not on the data
@@ -117,11 +117,20 @@ def test_batch_4_writes_the_batch_1_dataset(reference, tmp_path):
     assert not list(out.rglob(f"*{tio.format.TMP_MARK}*"))
 
 
-def test_batch_with_moving_body_and_pouring_falls_back(mix_reference, tmp_path):
+def test_batch_with_moving_body_and_pouring(mix_reference, tmp_path, monkeypatch):
     fams = {r["family"] for r in records(mix_reference).values()}
     assert {"gear_stir", "pouring"} <= fams, fams
+    batched = []
+    real = generator.simulate_batch_into
+
+    def spy(samples, *a, **k):
+        batched.extend(bool(s.scene.emitters) for s in samples)
+        return real(samples, *a, **k)
+
+    monkeypatch.setattr(generator, "simulate_batch_into", spy)
     out = tmp_path / "mix4"
     assert run_cli(out, *MIX, "--batch", "4") == 0
+    assert batched.count(True) == 2  # the pouring scenes ran in a batch
     assert tio.validate(out).ok
     assert_same_dataset(mix_reference, out)
 

@@ -26,7 +26,10 @@ Warp graph (``wp.capture_while``) and replayed every step where graphs are on
 host read of the loop flag per iteration.
 
 Requirements on the scenes of one batch: same dim, spacing, support_factor, dt,
-solver ``"dfsph"``, warm_start, the mixture ``"dfmm"`` (or one phase), no emitters.
+solver ``"dfsph"``, warm_start, the mixture ``"dfmm"`` (or one phase). Emitter scenes
+keep their capacity of rows; the rows not yet filled are not live (no neighbours, never
+a neighbour: the grid holds them in group B) and pass through each step, and the
+emitters append to each scene's rows at the host-scheduled times they would alone.
 Everything else (container, walls, moving bodies, fluid, K, densities, Cm, Dm,
 viscosity, speed_scale / sound_speed, gravity, tolerances, iteration bounds,
 neighbour capacities) may differ. Gradients are not supported.
@@ -107,9 +110,6 @@ class BatchedScene:
             if sc.phase_count > 1 and sc.mixture != "dfmm":
                 raise BatchError(f"scenes[{b}] ({sc.name}): only mixture='dfmm' is batched, "
                                  f"got {sc.mixture!r}")
-            if sc.emitters:
-                raise BatchError(f"scenes[{b}] ({sc.name}) has emitters; emitters are not "
-                                 "batched: step it alone with torchmix.step")
         counts = tuple(sc.capacity for sc in scenes)
         starts = tuple(int(c) for c in np.concatenate([[0], np.cumsum(counts)[:-1]]))
         bcounts = tuple(sc.boundary_count for sc in scenes)
@@ -156,9 +156,6 @@ class BatchedScene:
                 raise BatchError(f"states[{b}].scene is not scenes[{b}]")
             if not st._trusted:
                 st.validate()
-            if st.active_count != sc.capacity:
-                raise BatchError(f"states[{b}] has {st.active_count} active rows of "
-                                 f"{sc.capacity}; only fully active states are batched")
             if st.dtype != ref.dtype or st.device != ref.device:
                 raise BatchError(f"states[{b}] is {st.dtype} on {st.device}, states[0] "
                                  f"{ref.dtype} on {ref.device}")
@@ -175,13 +172,16 @@ class BatchedScene:
         kappa = torch.cat(ks) if ks and any(st.kappa is not None for st in states) else None
         return BatchedState(x=torch.cat(xs), v=torch.cat(vs), alpha=torch.cat(als),
                             accel=torch.cat(acs), t=torch.cat(ts), batch=self, kappa=kappa,
-                            info=[dict(st.info) for st in states])
+                            info=[dict(st.info) for st in states],
+                            active=tuple(int(st.active_count) for st in states))
 
 
 @dataclass(frozen=True, eq=False)
 class BatchedState:
     """The stacked state of a :class:`BatchedScene`: x, v, accel [N, D], alpha
-    [N, Kmax], t [B] (float64), kappa [N] or None, info: one dict per scene."""
+    [N, Kmax], t [B] (float64), kappa [N] or None, info: one dict per scene, active:
+    each scene's active rows (the first ``active[b]`` of its ``capacity``; emitters
+    fill the rest; None: all rows)."""
 
     x: torch.Tensor
     v: torch.Tensor
@@ -191,6 +191,11 @@ class BatchedState:
     batch: BatchedScene
     kappa: torch.Tensor | None = None
     info: list = field(default_factory=list)
+    active: tuple[int, ...] | None = None
+
+    @property
+    def active_counts(self) -> tuple[int, ...]:
+        return self.batch.counts if self.active is None else self.active
 
     @property
     def device(self) -> torch.device:
@@ -207,7 +212,7 @@ class BatchedState:
         return State(x=self.x[r], v=self.v[r], alpha=self.alpha[r, : sc.phase_count],
                      accel=self.accel[r], t=self.t[b].clone(), scene=sc,
                      info=dict(self.info[b]) if self.info else {},
-                     active_count=sc.capacity, kappa=kappa, _trusted=True)
+                     active_count=self.active_counts[b], kappa=kappa, _trusted=True)
 
     def split(self) -> list[State]:
         """One State per scene, in the order of the batch's scenes."""
@@ -267,6 +272,13 @@ class BatchedSolver:
         bsid = np.concatenate([np.full(c, b) for b, c in enumerate(batch.bcounts)])
         t["sid"] = tab(sid, torch.int32)
         t["bsid"] = tab(bsid, torch.int32)
+        # rows an emitter has not filled yet: live 0, grid group B (never a neighbour)
+        self._sid_np = sid.astype(np.int32)
+        t["live"] = buf(N, dt=torch.int32)
+        t["gid"] = buf(N, dt=torch.int32)
+        self._rows: tuple[int, ...] | None = None
+        self._partial = False
+        self.emitter_scenes = [b for b, sc in enumerate(scenes) if sc.emitters]
         vols = []
         for b, sc in enumerate(scenes):
             x, v, _ = sc.boundary_state(torch.zeros((), dtype=torch.float64), device, dtype)
@@ -305,7 +317,7 @@ class BatchedSolver:
         t["it"] = buf(1, dt=torch.int32)
         t["cond"] = buf(1, dt=torch.int32)
         t["err_sum"] = buf(B, dt=torch.float64)
-        t["counts"] = tab(batch.counts, torch.float64)
+        t["counts"] = buf(B, dt=torch.float64)  # active rows per scene (_set_rows)
         t["tol_div"] = tab([sc.tol_divergence for sc in scenes], torch.float64)
         t["tol_den"] = tab([sc.tol_density for sc in scenes], torch.float64)
         t["min_div"] = tab(np.ones(B), torch.int32)
@@ -430,6 +442,53 @@ class BatchedSolver:
         finally:
             self._capture_stream = None
 
+    def _set_rows(self, active: tuple[int, ...]) -> None:
+        """live, gid and the per-scene counts for these active rows (on change only)."""
+        if active == self._rows:
+            return
+        live = np.zeros(self.N, np.int32)
+        for b, n in enumerate(active):
+            live[self.batch.starts[b]:self.batch.starts[b] + n] = 1
+        t = self._t
+        t["live"].copy_(torch.from_numpy(live))
+        t["gid"].copy_(torch.from_numpy(np.where(live != 0, self._sid_np, self.B)
+                                        .astype(np.int32)))
+        t["counts"].copy_(torch.tensor(active, dtype=torch.float64))
+        self._rows = tuple(active)
+        self._partial = bool((live == 0).any())
+
+    def _emit(self, state: BatchedState, x_new: torch.Tensor, v_new: torch.Tensor,
+              accel_new: torch.Tensor, alpha_new: torch.Tensor) -> tuple[int, ...]:
+        """Append the particles each emitter scene releases during this step (as
+        ``Solver._emit`` does alone); returns the new active rows per scene."""
+        active = list(state.active_counts)
+        times = state.t.cpu().numpy()  # emitter scenes read the time once per step
+        D = self.D
+        for b in self.emitter_scenes:
+            sc, n = self.batch.scenes[b], active[b]
+            t0 = float(times[b])
+            for em in sc.emitters:
+                xe, ve = em.emit(t0, t0 + sc.dt, sc.spacing)
+                m = len(xe)
+                if not m:
+                    continue
+                if n + m > sc.capacity:
+                    err = SimulationError(
+                        f"{self._name(b)}: emitters need {n + m} particles but the scene's "
+                        f"capacity is {sc.capacity}; build the Scene with a larger capacity=")
+                    err.scenes = [b]
+                    raise err
+                r = slice(self.batch.starts[b] + n, self.batch.starts[b] + n + m)
+                x_new[r, :D] = torch.as_tensor(xe, dtype=self.dtype, device=self.device)
+                v_new[r, :D] = torch.as_tensor(ve, dtype=self.dtype, device=self.device)
+                accel_new[r] = 0.0
+                alpha_new[r] = 0.0
+                alpha_new[r, :sc.phase_count] = torch.as_tensor(em.alpha, dtype=self.dtype,
+                                                                device=self.device)
+                n += m
+            active[b] = n
+        return tuple(active)
+
     def _place_bodies(self, times: torch.Tensor) -> None:
         """The moving bodies' particles at the scenes' ``times`` [B] into xb, vb."""
         batch, D, xb, vb = self.batch, self.D, self._t["xb"], self._t["vb"]
@@ -510,7 +569,7 @@ class BatchedSolver:
 
         def kappa_and_check() -> None:
             # converged scenes are skipped (kappa = error = 0 there)
-            self._op(kb.kappa, kap_in + [int(divergence), t["sid"], t["active"]],
+            self._op(kb.kappa, kap_in + [int(divergence), t["sid"], t["live"], t["active"]],
                      [t["kappa"], t["err"], t["err_sum"]])
             ops.launch(kb.converge, 1, rule, [t["cond"]], stream=self._wp_stream(),
                        device=self.wp_device)
@@ -555,6 +614,7 @@ class BatchedSolver:
         kb, kp, kf, kn = self.kb, self.kp, self.kf, self.kn
         h, sigma, V0, dt = self.h, self.sigma, self.V0, self.dt
         with torch.no_grad(), self._stream_scope():
+            self._set_rows(tuple(state.active_counts))
             x, v, accel, alpha = t["x"], t["v"], t["accel"], t["alpha"]
             x[:, :D] = state.x
             v[:, :D] = state.v
@@ -569,13 +629,13 @@ class BatchedSolver:
                 self.bgrid.build(w["xbf"], float(h), groups=w["bsid"])
             # 1. neighbours (grouped by scene)
             self._op(kn.to_vec3f, [x], [t["xf"]])
-            self.grid.build(w["xf"], float(h), groups=w["sid"])
+            self.grid.build(w["xf"], float(h), groups=w["gid"])
             nbr, count, bnbr, bcount = t["nbr"], t["count"], t["bnbr"], t["bcount"]
-            self._op(kb.neighbor_list, [self.grid.id, x, x, t["sid"], h, 1,
+            self._op(kb.neighbor_list, [self.grid.id, x, x, t["sid"], t["live"], h, 1,
                                         k_nbr.HEALTH_FLUID_OVERFLOW],
                      [nbr, count, t["health"]])
             if self.bgrid is not None:
-                self._op(kb.neighbor_list, [self.bgrid.id, x, xb, t["sid"], h, 0,
+                self._op(kb.neighbor_list, [self.bgrid.id, x, xb, t["sid"], t["live"], h, 0,
                                             k_nbr.HEALTH_BOUNDARY_OVERFLOW],
                          [bnbr, bcount, t["health"]])
             else:
@@ -584,8 +644,8 @@ class BatchedSolver:
             # 2. mixture properties, density, DFSPH factor
             rho0, gamma = self._op(kb.mixture_props, [alpha, t["rho_k"], t["sid"], t["mix"]],
                                    [t["rho0"], t["gamma"]])
-            rho_hat, _ = self._op(kb.density, geo + [V0, h, sigma, t["sid"], t["lo"], t["hi"]],
-                                  [t["rho_hat"], t["health"]])
+            rho_hat, _ = self._op(kb.density, geo + [V0, h, sigma, t["sid"], t["live"], t["lo"],
+                                                     t["hi"]], [t["rho_hat"], t["health"]])
             (wall,) = self._op(kp.wall_term, geo + [rho0, h, sigma], [t["wall"]])
             (factor,) = self._op(kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
                                  [t["factor"]])
@@ -619,6 +679,13 @@ class BatchedSolver:
             # its iteration limits; the health message names the first cause)
             self._check_health()
             st = self._solve_results()
+            if self._partial:
+                self._op(kb.pass_inactive, [t["live"], x, v, accel, alpha,
+                                            int(ksum is not None)],
+                         [x_new, v_new, accel_new, alpha_new, t["kappa_sum"]])
+            active = state.active
+            if self.emitter_scenes:
+                active = self._emit(state, x_new, v_new, accel_new, alpha_new)
             self._steps += 1
             info = [{"density_iterations": int(st[1, 0, b]),
                      "divergence_iterations": int(st[0, 0, b]),
@@ -627,7 +694,7 @@ class BatchedSolver:
             return BatchedState(
                 x=x_new[:, :D].clone(), v=v_new[:, :D].clone(), alpha=alpha_new.clone(),
                 accel=accel_new[:, :D].clone(), t=state.t + dt, batch=batch,
-                kappa=None if ksum is None else ksum.clone(), info=info)
+                kappa=None if ksum is None else ksum.clone(), info=info, active=active)
 
 
 def _solver_for(batch: BatchedScene, device: torch.device, dtype: torch.dtype) -> BatchedSolver:

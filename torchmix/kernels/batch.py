@@ -5,7 +5,9 @@ tables indexed by it: ``rho_k`` [B, Kmax] (phases a scene lacks are padded with 
 positive density and have alpha = 0 everywhere, so they add exact zeros), ``Cm``,
 ``Dm``, ``nu`` (viscosity h c_s) [B], ``gravity`` [B] vectors, ``mix`` [B] (1: the
 scene runs the mixture model, 0: one phase, no exchange), the domain ``lo``/``hi``
-[B] and ``active`` [B] (the pressure solve of a converged scene is frozen).
+[B] and ``active`` [B] (the pressure solve of a converged scene is frozen). ``live``
+[N] is 0 for the rows an emitter has not filled yet: they have no neighbours, are no
+neighbours (the grid holds them in group B), and pass through the step.
 
 Neighbours come from a *grouped* Warp hash grid (group = scene id), so a query only
 visits the points of its own scene: scenes may overlap in space, stay in their own
@@ -46,6 +48,7 @@ def build(s):
         x_query: wp.array(dtype=V),
         x_points: wp.array(dtype=V),
         sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
         h: s,
         exclude_self: int,
         health_slot: int,
@@ -53,8 +56,12 @@ def build(s):
         count_out: wp.array(dtype=wp.int32),
         health: wp.array(dtype=wp.int32),
     ):
-        """neighbors.neighbor_list restricted to the query's group (its scene)."""
+        """neighbors.neighbor_list restricted to the query's group (its scene); none for
+        a row not yet emitted (``live`` 0: the grid holds those rows in group B)."""
         i = wp.tid()
+        if live[i] == 0:
+            count_out[i] = 0
+            return
         p = x_query[i]
         b = sid[i]
         cap = nbr_out.shape[1]
@@ -107,13 +114,17 @@ def build(s):
         h: s,
         sigma: s,
         sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
         lo: wp.array(dtype=V),
         hi: wp.array(dtype=V),
         rho_hat_out: wp.array(dtype=s),
         health: wp.array(dtype=wp.int32),
     ):
-        """density.density with per-scene domains and health counters."""
+        """density.density with per-scene domains and health counters (live rows)."""
         i = wp.tid()
+        if live[i] == 0:
+            rho_hat_out[i] = s(1.0)
+            return
         b = sid[i]
         rho_hat_out[i] = density_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, V0, h, sigma)
         slot = health_slot(x[i], lo[b], hi[b])
@@ -139,6 +150,7 @@ def build(s):
         dt: s,
         divergence: int,
         sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
         active: wp.array(dtype=wp.int32),
         kappa_out: wp.array(dtype=s),
         err_out: wp.array(dtype=s),
@@ -151,7 +163,7 @@ def build(s):
         e = s(0.0)
         kap = s(0.0)
         b = sid[i]
-        if active[b] != 0:
+        if active[b] != 0 and live[i] != 0:
             ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
                              dfsph_factor, V0, h, sigma, dt, divergence)
             kap = ke[0]
@@ -280,7 +292,35 @@ def build(s):
                               gravity[b], Cm[b], Dm[b], V0, h, sigma, dt, guard_count)
         write_exchange(i, alpha, change, alpha_out)
 
+    @wp.kernel
+    def pass_inactive(
+        live: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        accel: wp.array(dtype=V),
+        alpha: wp.array2d(dtype=s),
+        warm: int,
+        x_out: wp.array(dtype=V),
+        v_out: wp.array(dtype=V),
+        accel_out: wp.array(dtype=V),
+        alpha_out: wp.array2d(dtype=s),
+        kappa_sum: wp.array(dtype=s),
+    ):
+        """Rows not yet emitted leave the step as they came (as the solver alone passes
+        its unused rows through); their warm-start stiffness is 0."""
+        i = wp.tid()
+        if live[i] != 0:
+            return
+        x_out[i] = x[i]
+        v_out[i] = v[i]
+        accel_out[i] = accel[i]
+        for k in range(alpha.shape[1]):
+            alpha_out[i, k] = alpha[i, k]
+        if warm != 0:
+            kappa_sum[i] = s(0.0)
+
     return SimpleNamespace(neighbor_list=neighbor_list, mixture_props=mixture_props,
+                           pass_inactive=pass_inactive,
                            density=density, kappa=kappa, apply_pressure=apply_pressure,
                            solve_reset=solve_reset, converge=converge,
                            drift_stress=drift_stress, nonpressure=nonpressure,
