@@ -11,10 +11,11 @@
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
 # (default "train=96 valid=8 test=8"), GNS_SET (more overrides), GNS_GEN (generator options;
-# default "--workers 2 --batch 32"), GNS_HEADS (default "node flux"), BENCH_TRAJECTORIES
-# (test scenes of the learned-vs-physical bench, default 4), TRAIN_MINUTES
-# (default 15), MPS=1 (start the CUDA
-# MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control exists).
+# default "--workers 1 --batch 64": two processes on one GPU time-slice), GNS_HEADS
+# (default "node flux"), BENCH_TRAJECTORIES (test scenes of the learned-vs-physical bench,
+# default 4), TRAIN_MINUTES (default 15), GEN_CONFIGS and GEN_N (gen-sweep), MPS=1 (start
+# the CUDA MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control
+# exists).
 # Run from the project root with torchmix importable (pip install -e ., or PYTHONPATH).
 set -u
 OUT=${OUT:-out/gpu-figures}
@@ -110,12 +111,12 @@ sec_datagen() {
     --no-previews --set splits.train=8 --set splits.valid=0 --set splits.test=0
 }
 
-# the GNS subset, made by the batched generator (GNS_GEN; default 2 workers each
-# advancing 32 scenes at once): it is also the batched generator's throughput figure.
+# the GNS subset, made by the batched generator (GNS_GEN; default one worker
+# advancing 64 scenes at once): it is also the batched generator's throughput figure.
 # If that fails, the rest is made one scene per worker (the run resumes).
 sec_gns-data() {
   # shellcheck disable=SC2046,SC2086
-  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" ${GNS_GEN:---workers 2 --batch 32} $(splits)
+  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" ${GNS_GEN:---workers 1 --batch 64} $(splits)
   if ! $PY -m torchmix.io validate "$GNS_DATA" >/dev/null 2>&1; then
     # shellcheck disable=SC2046
     step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 $(splits)
