@@ -310,11 +310,12 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
         if not alive:
             break
         split = bs.split()
+        host = bs.to("cpu").split()  # the frame of every scene in a few transfers
         failed: dict[int, Exception] = {}
         for b, i in enumerate(alive):
             try:
-                _write_frame(samples[i], writers[i], split[b], t,
-                             split[b].active_count if samples[i].scene.emitters else None)
+                _write_frame(samples[i], writers[i], host[b], t,
+                             host[b].active_count if samples[i].scene.emitters else None)
             except BlowUp as e:
                 failed[b] = e
         if failed:

@@ -161,6 +161,11 @@ def test_batch_with_emitters_matches_alone(dtype, warm):
         assert o.active_count == s.active_count
         if warm:
             assert torch.equal(s.kappa, o.kappa)
+    moved = bs.to(torch.device("cpu"))  # (the generator reads frames this way)
+    assert moved.active == bs.active and moved.info == bs.info
+    for s, o in zip(moved.split(), bs.split(), strict=True):
+        assert s.active_count == o.active_count and torch.equal(s.x, o.x)
+        assert (s.kappa is None) == (not warm)
     # the unfilled rows passed through untouched (parked where the scene put them)
     r = slice(batch.starts[0] + bs.active[0], batch.rows(0).stop)
     assert torch.equal(bs.x[r], b0.x[r]) and torch.equal(bs.v[r], b0.v[r])

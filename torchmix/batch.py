@@ -214,6 +214,16 @@ class BatchedState:
                      info=dict(self.info[b]) if self.info else {},
                      active_count=self.active_counts[b], kappa=kappa, _trusted=True)
 
+    def to(self, device: Any) -> BatchedState:
+        """The same batched state on another device (one copy per tensor, e.g. to read
+        all scenes' frames with a handful of transfers instead of a few per scene)."""
+        def cv(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.to(device=device)
+
+        return BatchedState(x=cv(self.x), v=cv(self.v), alpha=cv(self.alpha),
+                            accel=cv(self.accel), t=cv(self.t), batch=self.batch,
+                            kappa=cv(self.kappa), info=self.info, active=self.active)
+
     def split(self) -> list[State]:
         """One State per scene, in the order of the batch's scenes."""
         return [self.scene_state(b) for b in range(self.batch.size)]
