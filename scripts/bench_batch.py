@@ -4,6 +4,10 @@ Jacobi iteration), against stepping the same scenes one by one; host kernel laun
 per step of the eager batched step.
 
     python scripts/bench_batch.py [--device cpu] [--steps 50] [--sizes 1 4 16] [--spacing 0.05]
+    python scripts/bench_batch.py --recipe mix2d --sizes 16 64 --steps 30 --device cuda
+
+``--recipe``: the first B train draws of a datagen recipe instead (its families, moving
+bodies, emitters and pressure iterations: what the generator's batched step costs).
 """
 
 import argparse
@@ -38,10 +42,26 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--spacing", type=float, default=0.05, help="particle spacing [m]")
+    ap.add_argument("--recipe", default=None,
+                    help="draw the scenes from this datagen recipe (e.g. mix2d) instead")
     args = ap.parse_args()
     dev = torch.device(args.device)
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "CPU (Warp, 1 thread)"
-    print(f"batched vs one by one on {name}, spacing {args.spacing} m, {args.steps} steps")
+    what = f"recipe {args.recipe}" if args.recipe else f"dam breaks, spacing {args.spacing} m"
+    print(f"batched vs one by one on {name}, {what}, {args.steps} steps")
+
+    def draw(B: int):
+        """B scenes and their initial states on ``dev``."""
+        if args.recipe is None:
+            scs = tiny_scenes(B, args.spacing)
+            return scs, [sc.initial_state(device=dev) for sc in scs]
+        from datagen import generator
+        from datagen.recipe import load_recipe
+
+        recipe = load_recipe(args.recipe)
+        samples = [generator.sample_scene(recipe, "train", i) for i in range(B)]
+        return ([s.scene for s in samples],
+                [generator._initial_state(s, str(dev)) for s in samples])
 
     def sync():
         if dev.type == "cuda":
@@ -54,10 +74,10 @@ def main() -> None:
         launches[0] += 1
         return real(*a, **k)
 
-    def batched(scs, graphs: bool) -> tuple[float, float, list]:
+    def batched(scs, states, graphs: bool) -> tuple[float, float, list]:
         tb.USE_GRAPHS = graphs
         batch = tb.BatchedScene.from_scenes(scs)
-        bs = tb.rollout(batch.initial_state(device=dev), 5)  # warm up / compile / capture
+        bs = tb.rollout(batch.stack(states), 5)  # warm up / compile / capture
         sync()
         ops.launch = counting
         launches[0] = 0
@@ -72,17 +92,17 @@ def main() -> None:
         return dt, launches[0] / args.steps, bs.info
 
     for B in args.sizes:
-        scs = tiny_scenes(B, args.spacing)
-        dt_e, per_step_launches, info = batched(scs, False)
-        dt_g, _, _ = batched(scs, True)
-        alone = [tm.rollout(sc.initial_state(device=dev), 5)[0] for sc in scs]
+        scs, states = draw(B)
+        dt_e, per_step_launches, info = batched(scs, states, False)
+        dt_g, _, _ = batched(scs, states, True)
+        alone = [tm.rollout(st, 5)[0] for st in states]
         sync()
         t0 = time.perf_counter()
         for _ in range(args.steps):
             alone = [tm.step(s) for s in alone]
         sync()
         dt_a = (time.perf_counter() - t0) / args.steps
-        n = sum(sc.initial_state().x.shape[0] for sc in scs)
+        n = sum(st.active_count for st in states)
         its = max(i["density_iterations"] + i["divergence_iterations"] for i in info)
         print(f"B={B:3d} N={n:6d} | batched, graphs {1e3 * dt_g:8.2f} ms/step "
               f"{1e3 * dt_g / B:7.3f} ms/scene-step | batched, eager {1e3 * dt_e:8.2f} ms/step "
