@@ -82,6 +82,8 @@ sec_batch() {
   # shellcheck disable=SC2086
   step 150 $PY scripts/bench_batch.py --device "$DEVICE" --spacing 0.01 --steps 100 \
     --sizes ${BATCH_SIZES:-1 8 32 128}
+  # the generator's own draws (bodies, pouring, ~100 pressure iterations per step)
+  step 200 $PY scripts/bench_batch.py --device "$DEVICE" --recipe mix2d --steps 30 --sizes 16 64
 }
 
 sec_gen-sweep() {
