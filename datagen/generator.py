@@ -309,7 +309,6 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
                     iters[i].append(bs.info[b].get("density_iterations", 0))
         if not alive:
             break
-        split = bs.split()
         host = bs.to("cpu").split()  # the frame of every scene in a few transfers
         failed: dict[int, Exception] = {}
         for b, i in enumerate(alive):
@@ -319,7 +318,7 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
             except BlowUp as e:
                 failed[b] = e
         if failed:
-            bs = drop(failed, split)
+            bs = drop(failed, bs.split())
     if alive:
         for b, st in enumerate(bs.split()):
             results[alive[b]] = _diagnostics(vol0[alive[b]], st, iters[alive[b]])

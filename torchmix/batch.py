@@ -287,7 +287,6 @@ class BatchedSolver:
         t["live"] = buf(N, dt=torch.int32)
         t["gid"] = buf(N, dt=torch.int32)
         self._rows: tuple[int, ...] | None = None
-        self._partial = False
         self.emitter_scenes = [b for b, sc in enumerate(scenes) if sc.emitters]
         vols = []
         for b, sc in enumerate(scenes):
@@ -465,7 +464,6 @@ class BatchedSolver:
                                         .astype(np.int32)))
         t["counts"].copy_(torch.tensor(active, dtype=torch.float64))
         self._rows = tuple(active)
-        self._partial = bool((live == 0).any())
 
     def _emit(self, state: BatchedState, x_new: torch.Tensor, v_new: torch.Tensor,
               accel_new: torch.Tensor, alpha_new: torch.Tensor) -> tuple[int, ...]:
@@ -580,7 +578,7 @@ class BatchedSolver:
         def kappa_and_check() -> None:
             # converged scenes are skipped (kappa = error = 0 there)
             self._op(kb.kappa, kap_in + [int(divergence), t["sid"], t["live"], t["active"]],
-                     [t["kappa"], t["err"], t["err_sum"]])
+                     [t["kappa"], t["err_sum"]])
             ops.launch(kb.converge, 1, rule, [t["cond"]], stream=self._wp_stream(),
                        device=self.wp_device)
 
@@ -689,7 +687,7 @@ class BatchedSolver:
             # its iteration limits; the health message names the first cause)
             self._check_health()
             st = self._solve_results()
-            if self._partial:
+            if self._rows != self.batch.counts:  # rows not yet emitted pass through
                 self._op(kb.pass_inactive, [t["live"], x, v, accel, alpha,
                                             int(ksum is not None)],
                          [x_new, v_new, accel_new, alpha_new, t["kappa_sum"]])

@@ -153,24 +153,20 @@ def build(s):
         live: wp.array(dtype=wp.int32),
         active: wp.array(dtype=wp.int32),
         kappa_out: wp.array(dtype=s),
-        err_out: wp.array(dtype=s),
         err_sum: wp.array(dtype=wp.float64),
     ):
-        """dfsph.kappa for the particles of active scenes; 0 (kappa and error) for the
-        others (their solve is over: nothing reads them). Adds each particle's error to
-        its scene's float64 ``err_sum`` (read and cleared by :func:`converge`)."""
+        """dfsph.kappa for the particles of active scenes (0 for the others: their solve
+        is over); each particle's error goes into its scene's float64 ``err_sum`` (read
+        and cleared by :func:`converge`)."""
         i = wp.tid()
-        e = s(0.0)
         kap = s(0.0)
         b = sid[i]
         if active[b] != 0 and live[i] != 0:
             ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
                              dfsph_factor, V0, h, sigma, dt, divergence)
             kap = ke[0]
-            e = ke[1]
-            wp.atomic_add(err_sum, b, wp.float64(e))
+            wp.atomic_add(err_sum, b, wp.float64(ke[1]))
         kappa_out[i] = kap
-        err_out[i] = e
 
     @wp.kernel
     def apply_pressure(
