@@ -22,8 +22,8 @@ thus runs exactly the iterations it runs alone, up to the rounding of the error 
 (float64 here, the dtype of the state alone). The rule runs on the device
 (``kernels.batch.converge``), so a whole solve is a device-side loop: captured once as a
 Warp graph (``wp.capture_while``) and replayed every step where graphs are on
-(``USE_GRAPHS``: the CPU by default, CUDA with ``TORCHMIX_GRAPHS=1``), else run with one
-host read of the loop flag per iteration.
+(``USE_GRAPHS``: on by default, CPU and CUDA; ``TORCHMIX_GRAPHS=0`` turns it off), else
+run with one host read of the loop flag per iteration.
 
 Requirements on the scenes of one batch: same dim, spacing, support_factor, dt,
 solver ``"dfsph"``, warm_start, the mixture ``"dfmm"`` (or one phase). Emitter scenes
@@ -61,9 +61,10 @@ __all__ = ["BatchedScene", "BatchedState", "BatchError", "step", "rollout"]
 
 # The pressure solves as captured Warp graphs: a device-side loop (wp.capture_while) with
 # no host round trip per iteration; same floats as the eager solve (it replays the same
-# launches). USE_GRAPHS None (TORCHMIX_GRAPHS unset or "auto"): on the CPU only, the
-# CUDA path being still unmeasured; True ("1"): CPU and CUDA; False ("0"): never.
-USE_GRAPHS: bool | None = {"1": True, "0": False}.get(os.environ.get("TORCHMIX_GRAPHS", "auto"))
+# launches). TORCHMIX_GRAPHS unset, "auto" or "1": on (CPU and CUDA; on an H100 the mix2d
+# draws step 3.1x faster at B = 64, docs/benchmarks.md); "0": never (eager, one host read
+# of the loop flag per Jacobi iteration).
+USE_GRAPHS: bool = os.environ.get("TORCHMIX_GRAPHS", "auto") != "0"
 
 
 class BatchError(ValueError):
@@ -407,8 +408,6 @@ class BatchedSolver:
         return ops.warp_stream(self.device)
 
     def _graphs_on(self) -> bool:
-        if USE_GRAPHS is None:
-            return self.device.type == "cpu"
         return bool(USE_GRAPHS)
 
     def _graphed(self, key: Any, run) -> None:
