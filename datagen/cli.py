@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -188,6 +189,10 @@ def _main(argv: list[str] | None) -> int:
     def progress(rec: dict) -> None:
         bar.update(1)
 
+    def _terminated(signum, frame):  # a scheduler's SIGTERM: stop as on Ctrl-C
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, _terminated)
     with logging_redirect_tqdm(loggers=[log]):
         try:
             if args.executor == "ray":
@@ -204,6 +209,8 @@ def _main(argv: list[str] | None) -> int:
             bar.close()
             print("interrupted: re-run the same command to resume", file=sys.stderr)
             return 130
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
     bar.close()
     elapsed = time.perf_counter() - t0
     todo = generator.missing(recipe, out)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -69,6 +70,9 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(devices: Any, recipe_dict: dict, source: str) -> None:
+    # Ctrl-C reaches the whole process group: the main process alone handles it (and
+    # stops the workers, _stop_pool), instead of every worker raising mid-step
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     # each worker takes the next device from the queue: round robin over the devices
     _WORKER["device"] = devices.get()
     _WORKER["recipe"] = check_recipe(recipe_dict, source=source)
@@ -140,8 +144,9 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
     queue = ctx.Queue()
     for w in range(workers):
         queue.put(devices[w % len(devices)])
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(queue, recipe.to_dict(), recipe.source)) as pool:
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(queue, recipe.to_dict(), recipe.source))
+    try:
         if batch > 1:
             pending = {pool.submit(_run_group_in_worker, str(out),
                                    [(t.split, t.index) for t in g])
@@ -150,21 +155,39 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
                 fin, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in fin:
                     _collect(f.result(), recs, fails, progress)
-            return recs, fails
-        futs = {pool.submit(_run_in_worker, str(out), t.split, t.index): t for t in todo}
-        pending = set(futs)
-        while pending:
-            fin, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in fin:
-                try:
-                    recs.append(f.result())
-                except GenerationError as e:
-                    log.error("%s", e)
-                    fails.append(str(e))
-                    continue
-                if progress:
-                    progress(recs[-1])
+        else:
+            pending = {pool.submit(_run_in_worker, str(out), t.split, t.index) for t in todo}
+            while pending:
+                fin, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in fin:
+                    try:
+                        recs.append(f.result())
+                    except GenerationError as e:
+                        log.error("%s", e)
+                        fails.append(str(e))
+                        continue
+                    if progress:
+                        progress(recs[-1])
+    except BaseException:  # Ctrl-C, SIGTERM (cli), a crashed worker: stop now
+        _stop_pool(pool)
+        remove_task_temps(out, [t for t in todo if not done(out, t)])
+        raise
+    pool.shutdown(wait=True)
     return recs, fails
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued tasks and terminate the workers at once, instead of waiting for
+    every submitted task (what leaving a ``with ProcessPoolExecutor`` block does). A
+    worker holds only temp files (commits are atomic renames), so nothing finished is
+    lost; the caller removes the temp files."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=30)
 
 
 # ---------------------------------------------------------------------------------

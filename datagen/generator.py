@@ -511,20 +511,19 @@ def generate_group(recipe: Recipe, out: Path, tasks: list[Task], device: str = "
                 log.warning("batch of %d failed (%s: %s); running its scenes alone",
                             len(g), type(e).__name__, e)
                 res = None
-            if res is not None:
-                for w, r in zip(writers, res, strict=True):
+            share = (time.perf_counter() - t0) / len(g)
+            if res is not None:  # record each as it commits (not after all of them)
+                for k, w, r in zip(g, writers, res, strict=True):
                     if isinstance(r, dict):
                         w.attrs.update(r)
                         w.commit()
-        share = (time.perf_counter() - t0) / len(g)
+                        results[k] = _record(recipe, out, tasks[k], samples[k], seeds[k], 0,
+                                             share, device, [], r)
         if res is None:
             single += g
             continue
         for k, r in zip(g, res, strict=True):
-            if isinstance(r, dict):
-                results[k] = _record(recipe, out, tasks[k], samples[k], seeds[k], 0, share,
-                                     device, [], r)
-            else:
+            if not isinstance(r, dict):
                 rejections: list[dict] = []
                 _reject(out, tasks[k], 0, seeds[k], samples[k], r, rejections)
                 if sim["max_attempts"] > 1:

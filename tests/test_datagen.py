@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -263,6 +264,21 @@ def test_blow_up_is_redrawn_with_recorded_seed(tmp_path, monkeypatch):
 def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
     out, full = kill_then_resume(tmp_path, 6)
     assert_same(dataset_content(out), dataset_content(full))
+
+
+@pytest.mark.parametrize("sig,train", [(signal.SIGINT, 24), (signal.SIGTERM, 8)],
+                         ids=["ctrl-c", "sigterm"])
+def test_interrupt_stops_the_workers_at_once_and_resumes(tmp_path, sig, train):
+    """Ctrl-C (SIGINT to the process group) or SIGTERM to the main process (`kill`, a
+    scheduler) on a run with worker processes ends it within seconds: queued tasks
+    cancelled, workers terminated, their temp files removed. Before, Ctrl-C let the pool
+    run every queued trajectory (~15 s more here; on a GPU, batches of 64 scenes ran on
+    for minutes) and SIGTERM left the workers running. The same command resumes
+    (resume == uninterrupted: test_resume_after_sigkill_matches_uninterrupted)."""
+    out, _ = kill_then_resume(tmp_path, train, "--workers", "2", sig=sig, frames=61,
+                              within=6.0, uninterrupted=False)
+    assert tio.validate(out).ok
+    assert tio.load_metadata(out)["num_trajs_train"] == train
 
 
 def test_ray_executor_local(reference, tmp_path):
