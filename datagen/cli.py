@@ -20,12 +20,17 @@ from .recipe import RecipeError, load_recipe
 
 log = logging.getLogger("datagen")
 
+# Defaults on GPUs, from the sweep on one H100 (mix2d, 128 trajectories, docs/benchmarks.md):
+# 4 workers x 32 scenes 7,375 traj/h; 8 x 16 6,837; 2 x 64 5,505; 1 x 128 3,776.
+GPU_WORKERS = 4
+GPU_BATCH = 32
+
 EPILOG = """\
 examples:
   torchmix generate datasets/quickstart.toml --out data/quickstart
   torchmix generate quickstart --set splits.train=4 --set simulation.frames=10
-  torchmix generate mix2d --device cuda --workers 8          # 8 workers over all GPUs
-  torchmix generate mix2d --device cuda --batch 16           # 16 scenes per step launch
+  torchmix generate mix2d                                    # all GPUs, 4 workers x 32 scenes each
+  torchmix generate mix2d --device cuda:0 --workers 8 --batch 16
   torchmix generate mix2d --shard 3/16                       # one of 16 scheduler jobs
   torchmix generate mix2d --executor ray --ray-address auto  # on a Ray cluster
 
@@ -58,17 +63,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "cuda:0,cuda:1 (default: auto)")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, spread round-robin over the devices; more than "
-                        "one per GPU runs small scenes concurrently, time-sliced unless "
-                        "CUDA MPS runs (default: one per device)")
-    p.add_argument("--batch", type=int, default=1, metavar="N",
+                        "one per GPU runs batches concurrently, time-sliced unless CUDA "
+                        f"MPS runs (default: {GPU_WORKERS} per GPU, else 1)")
+    p.add_argument("--batch", type=int, default=None, metavar="N",
                    help="each worker advances N scenes together with the batched solver "
-                        "(torchmix.batch: one set of kernel launches per step for all N); "
-                        "helps with many small scenes on a GPU, where a step is launch "
-                        "bound (on a CPU it gains little or is slower). The dataset is "
-                        "identical to --batch 1 (default). Scenes the batch cannot take "
-                        "(another dt or solver) run alone; a blown-up scene is re-drawn "
-                        "alone. Its pressure solves run as captured Warp graphs on a CPU, "
-                        "and on CUDA with TORCHMIX_GRAPHS=1 (not yet measured there)")
+                        "(torchmix.batch: one set of kernel launches per step for all N, "
+                        "its pressure solves replayed as captured graphs); for many small "
+                        "scenes on a GPU, where a step is launch bound. The dataset is "
+                        "identical to --batch 1. Scenes the batch cannot take (another dt "
+                        "or solver) run alone; a blown-up scene is re-drawn alone "
+                        f"(default: {GPU_BATCH} on a GPU, 1 on a CPU; of the configurations "
+                        f"measured on one H100 the mix2d recipe runs fastest as --workers "
+                        f"{GPU_WORKERS} --batch {GPU_BATCH}, docs/benchmarks.md)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local processes (default) or Ray tasks (one per shard; needs the "
                         "ray extra)")
@@ -142,6 +148,23 @@ def _human(n: float) -> str:
     return f"{n:.1f} TB"
 
 
+def parallelism(devices: list[str], workers: int | None, batch: int | None
+                ) -> tuple[int, int]:
+    """(workers, batch) for ``--workers`` / ``--batch`` (None: the default for the
+    devices: GPU_WORKERS per GPU and GPU_BATCH scenes each on GPUs, one unbatched
+    worker per device on CPUs)."""
+    gpus = sum(d.startswith("cuda") for d in devices)
+    if workers is None:
+        workers = GPU_WORKERS * gpus + (len(devices) - gpus)
+    if batch is None:
+        batch = GPU_BATCH if gpus else 1
+    if workers < 1:
+        raise RecipeError(f"--workers {workers}: must be >= 1")
+    if batch < 1:
+        raise RecipeError(f"--batch {batch}: must be >= 1 (1: one scene per step)")
+    return workers, batch
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``torchmix generate`` / ``python -m datagen``; returns the exit code."""
     try:
@@ -168,19 +191,15 @@ def _main(argv: list[str] | None) -> int:
         generator.prepare_output(out, recipe, overwrite=args.overwrite)
         _setup_logging(out, args.quiet)
         devices = executors.resolve_devices(args.device)
-        workers = args.workers if args.workers is not None else len(devices)
-        if workers < 1:
-            raise RecipeError("--workers must be >= 1")
-        if args.batch < 1:
-            raise RecipeError("--batch must be >= 1")
+        workers, args.batch = parallelism(devices, args.workers, args.batch)
     except RecipeError as e:
         print(f"torchmix generate: {e}", file=sys.stderr)
         return 2
 
     already = sum(generator.done(out, t) for t in tasks)
-    log.info("%s: %d trajectories in shard %d/%d, %d already done; %s on %s",
+    log.info("%s: %d trajectories in shard %d/%d, %d already done; %s, batch %d, on %s",
              out, len(tasks), shard, shards, already,
-             f"{workers} worker(s)" if args.executor == "local" else "ray",
+             f"{workers} worker(s)" if args.executor == "local" else "ray", args.batch,
              ",".join(devices))
     t0 = time.perf_counter()
     bar = tqdm(total=len(tasks), initial=already, unit="traj", disable=args.quiet,

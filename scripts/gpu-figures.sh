@@ -6,12 +6,12 @@
 # Sections: tests bench cache grad table reproduce batch datagen gen-sweep gns-data gns-train
 # gns-eval (batch: scripts/bench_batch.py, batched scenes with graph and eager solves vs one
 # at a time, BATCH_SIZES; gen-sweep: the generator's throughput on GEN_N mix2d trajectories
-# for each of GEN_CONFIGS, "WORKERSxBATCH" with a trailing g for TORCHMIX_GRAPHS=1)
+# for each of GEN_CONFIGS, "WORKERSxBATCH", graph solves with a trailing g, else eager)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
 # (default "train=96 valid=8 test=8"), GNS_SET (more overrides), GNS_GEN (generator options;
-# default "--workers 1 --batch 64": two processes on one GPU time-slice), GNS_HEADS
+# default: the generator's own, 4 workers x 32 scenes per GPU), GNS_HEADS
 # (default "node flux"), BENCH_TRAJECTORIES (test scenes of the learned-vs-physical bench,
 # default 4), TRAIN_MINUTES (default 15), GEN_CONFIGS and GEN_N (gen-sweep), MPS=1 (start
 # the CUDA MPS daemon before the multi-worker datagen runs, if nvidia-cuda-mps-control
@@ -88,7 +88,7 @@ sec_batch() {
 
 sec_gen-sweep() {
   local cfg w b g
-  for cfg in ${GEN_CONFIGS:-1x64 1x128 1x128g 2x64g}; do
+  for cfg in ${GEN_CONFIGS:-4x32 4x32g 8x16g 2x64g}; do
     g=0; case $cfg in *g) g=1; cfg=${cfg%g};; esac
     w=${cfg%x*}; b=${cfg#*x}
     step 400 env TORCHMIX_GRAPHS=$g $PY -m datagen mix2d --out "$OUT/sweep-$cfg-g$g" \
@@ -99,29 +99,29 @@ sec_gen-sweep() {
 
 sec_datagen() {
   # concurrent workers, unbatched: 1 and 8 processes on the GPU
-  step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 \
+  step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 --batch 1 \
     --no-previews --set splits.train=2 --set splits.valid=0 --set splits.test=0
-  step 180 $PY -m datagen mix2d --out "$OUT/mix2d-w8" --device "$DEVICE" --workers 8 \
+  step 180 $PY -m datagen mix2d --out "$OUT/mix2d-w8" --device "$DEVICE" --workers 8 --batch 1 \
     --no-previews --set splits.train=16 --set splits.valid=0 --set splits.test=0
   if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control >/dev/null; then
     nvidia-cuda-mps-control -d && echo "### MPS daemon started"
-    step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w8-mps" --device "$DEVICE" --workers 8 \
+    step 150 $PY -m datagen mix2d --out "$OUT/mix2d-w8-mps" --device "$DEVICE" --workers 8 --batch 1 \
       --no-previews --set splits.train=16 --set splits.valid=0 --set splits.test=0
     echo quit | nvidia-cuda-mps-control
   fi
-  step 150 $PY -m datagen mix3d --out "$OUT/mix3d-w8" --device "$DEVICE" --workers 8 \
+  step 150 $PY -m datagen mix3d --out "$OUT/mix3d-w8" --device "$DEVICE" --workers 8 --batch 1 \
     --no-previews --set splits.train=8 --set splits.valid=0 --set splits.test=0
 }
 
-# the GNS subset, made by the batched generator (GNS_GEN; default one worker
-# advancing 64 scenes at once): it is also the batched generator's throughput figure.
+# the GNS subset, made by the batched generator (GNS_GEN; default the generator's GPU
+# default, 4 workers x 32 scenes): it is also the batched generator's throughput figure.
 # If that fails, the rest is made one scene per worker (the run resumes).
 sec_gns-data() {
   # shellcheck disable=SC2046,SC2086
-  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" ${GNS_GEN:---workers 1 --batch 64} $(splits)
+  step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" ${GNS_GEN:-} $(splits)
   if ! $PY -m torchmix.io validate "$GNS_DATA" >/dev/null 2>&1; then
     # shellcheck disable=SC2046
-    step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 $(splits)
+    step 1800 $PY -m datagen mix2d --out "$GNS_DATA" --device "$DEVICE" --workers 8 --batch 1 $(splits)
   fi
   $PY -m torchmix.io validate "$GNS_DATA" | tail -3
 }

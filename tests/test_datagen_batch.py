@@ -14,7 +14,7 @@ import pytest
 from killrun import kill_then_resume
 
 from datagen import cli, generator
-from datagen.recipe import load_recipe
+from datagen.recipe import RecipeError, load_recipe
 from torchmix import batch as tb
 from torchmix import io as tio
 
@@ -273,7 +273,21 @@ def test_batch_error_runs_scenes_alone(reference, tmp_path, monkeypatch):
 
 def test_batch_must_be_positive(tmp_path, capsys):
     assert run_cli(tmp_path / "x", "--batch", "0") == 2
-    assert "--batch must be >= 1" in capsys.readouterr().err
+    assert "--batch 0: must be >= 1" in capsys.readouterr().err
+
+
+def test_default_parallelism_per_device():
+    """GPUs get GPU_WORKERS batched workers each (the H100 sweep's best), CPUs one
+    unbatched worker each; explicit values win."""
+    g, b = cli.GPU_WORKERS, cli.GPU_BATCH
+    assert (g, b) == (4, 32)
+    assert cli.parallelism(["cpu"], None, None) == (1, 1)
+    assert cli.parallelism(["cuda:0"], None, None) == (g, b)
+    assert cli.parallelism(["cuda:0", "cuda:1"], None, None) == (2 * g, b)
+    assert cli.parallelism(["cuda:0"], 1, 8) == (1, 8)
+    assert cli.parallelism(["cpu"], 2, None) == (2, 1)
+    with pytest.raises(RecipeError, match="--workers 0"):
+        cli.parallelism(["cpu"], 0, None)
 
 
 def test_help_documents_batch():
