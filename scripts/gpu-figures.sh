@@ -3,10 +3,11 @@
 #
 #   scripts/gpu-figures.sh [SECTION ...]      (default: all sections, in this order)
 #
-# Sections: tests bench cache grad table reproduce batch datagen gen-sweep gns-data gns-train
-# gns-eval (batch: scripts/bench_batch.py, batched scenes with graph and eager solves vs one
-# at a time, BATCH_SIZES; gen-sweep: the generator's throughput on GEN_N mix2d trajectories
-# for each of GEN_CONFIGS, "WORKERSxBATCH", graph solves with a trailing g, else eager)
+# Sections: tests bench cache grad table reproduce batch datagen gen-sweep mix2d-full gns-data
+# gns-train gns-eval (mix2d-full: the whole mix2d recipe with the generator's defaults;
+# batch: scripts/bench_batch.py, batched scenes with graph and eager solves vs one at a
+# time, BATCH_SIZES; gen-sweep: the generator's throughput on GEN_N mix2d trajectories for
+# each of GEN_CONFIGS, "WORKERSxBATCH", graph solves with a trailing g, else eager)
 # Environment: OUT (logs and results; default out/gpu-figures), DEVICE (default cuda:0),
 # BUDGET (seconds for the whole call; sections are cut to what is left, default 3600),
 # PYTHON (default python3), GNS_DATA (default $OUT/mix2d-subset), GNS_SPLITS
@@ -97,6 +98,13 @@ sec_gen-sweep() {
   done
 }
 
+# the whole mix2d recipe with the generator's defaults (4 workers x 32 scenes per GPU);
+# a call cut by BUDGET is resumed by running the section again (add the calls' times)
+sec_mix2d-full() {
+  step 1800 $PY -m datagen mix2d --out "$OUT/mix2d-full" --device "$DEVICE" --no-previews
+  $PY -m torchmix.io validate "$OUT/mix2d-full" | tail -1
+}
+
 sec_datagen() {
   # concurrent workers, unbatched: 1 and 8 processes on the GPU
   step 120 $PY -m datagen mix2d --out "$OUT/mix2d-w1" --device "$DEVICE" --workers 1 --batch 1 \
@@ -151,7 +159,7 @@ sec_gns-eval() {
     --device "$DEVICE" --trajectories "${BENCH_TRAJECTORIES:-4}"
 }
 
-ALL="tests bench cache grad table reproduce batch datagen gen-sweep gns-data gns-train gns-eval"
+ALL="tests bench cache grad table reproduce batch datagen gen-sweep mix2d-full gns-data gns-train gns-eval"
 [ "${1:-}" = "-h" ] || [ "${1:-}" = "--help" ] && { awk 'NR > 1 && !/^#/ {exit} NR > 1' "$0"; exit 0; }
 nvidia-smi -L 2>/dev/null
 for s in ${@:-$ALL}; do
