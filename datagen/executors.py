@@ -97,6 +97,14 @@ def _groups(tasks: list[Task], batch: int) -> list[list[Task]]:
     return [tasks[j:j + batch] for j in range(0, len(tasks), batch)]
 
 
+def _outcome(fn: Callable[..., dict[str, Any]], *args: Any) -> dict[str, Any] | GenerationError:
+    """``fn(*args)``, or the GenerationError it raised (a trajectory that gave up)."""
+    try:
+        return fn(*args)
+    except GenerationError as e:
+        return e
+
+
 def _collect(res: list, recs: list[dict], fails: list[str], progress: Progress | None) -> None:
     for r in res:
         if isinstance(r, GenerationError):
@@ -131,14 +139,8 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
                 _collect(generate_group(recipe, out, group, dev), recs, fails, progress)
             return recs, fails
         for task in todo:
-            try:
-                recs.append(generate_trajectory(recipe, out, task, dev))
-            except GenerationError as e:
-                log.error("%s", e)
-                fails.append(str(e))
-                continue
-            if progress:
-                progress(recs[-1])
+            _collect([_outcome(generate_trajectory, recipe, out, task, dev)], recs, fails,
+                     progress)
         return recs, fails
     ctx = mp.get_context("spawn")  # CUDA and Warp do not survive fork
     queue = ctx.Queue()
@@ -160,14 +162,7 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
             while pending:
                 fin, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in fin:
-                    try:
-                        recs.append(f.result())
-                    except GenerationError as e:
-                        log.error("%s", e)
-                        fails.append(str(e))
-                        continue
-                    if progress:
-                        progress(recs[-1])
+                    _collect([_outcome(f.result)], recs, fails, progress)
     except BaseException:  # Ctrl-C, SIGTERM (cli), a crashed worker: stop now
         _stop_pool(pool)
         remove_task_temps(out, [t for t in todo if not done(out, t)])
