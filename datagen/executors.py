@@ -93,8 +93,18 @@ def _run_group_in_worker(out: str, tasks: list[tuple[str, int]]
                           _WORKER["device"])
 
 
-def _groups(tasks: list[Task], batch: int) -> list[list[Task]]:
-    return [tasks[j:j + batch] for j in range(0, len(tasks), batch)]
+def groups(tasks: list[Task], batch: int, workers: int = 1) -> list[list[Task]]:
+    """``tasks`` in order, cut into groups of at most ``batch``: as few as that allows
+    but at least one per worker (while there are tasks), and of even sizes, so that
+    24 trajectories on 4 workers x 32 become 4 groups of 6 rather than one of 24, and
+    100 on 2 x 64 two of 50 rather than 64 + 36 (same files: batching changes no
+    result)."""
+    n = len(tasks)
+    if not n:
+        return []
+    k = min(n, max(-(-n // batch), workers))
+    cuts = [n * j // k for j in range(k + 1)]
+    return [tasks[a:b] for a, b in zip(cuts, cuts[1:], strict=False)]
 
 
 def _outcome(fn: Callable[..., dict[str, Any]], *args: Any) -> dict[str, Any] | GenerationError:
@@ -135,7 +145,7 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
         if torch.device(dev).type == "cuda":
             torch.cuda.set_device(torch.device(dev))
         if batch > 1:
-            for group in _groups(todo, batch):
+            for group in groups(todo, batch):
                 _collect(generate_group(recipe, out, group, dev), recs, fails, progress)
             return recs, fails
         for task in todo:
@@ -152,7 +162,7 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
         if batch > 1:
             pending = {pool.submit(_run_group_in_worker, str(out),
                                    [(t.split, t.index) for t in g])
-                       for g in _groups(todo, batch)}
+                       for g in groups(todo, batch, workers)}
             while pending:
                 fin, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for f in fin:

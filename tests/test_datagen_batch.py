@@ -303,3 +303,26 @@ def test_help_documents_batch():
 def test_batch_resume_after_sigkill_matches_uninterrupted(tmp_path):
     out, full = kill_then_resume(tmp_path, 8, "--batch", "2")
     assert_same_content(trajectories(out), trajectories(full))
+
+
+@pytest.mark.parametrize("n,batch,workers,sizes", [
+    (24, 32, 4, [6, 6, 6, 6]),        # a small recipe still uses every worker
+    (100, 64, 2, [50, 50]),           # even groups, not 64 + 36
+    (3, 32, 4, [1, 1, 1]),            # never an empty group
+    (10, 4, 1, [3, 3, 4]),            # as few as the batch allows
+    (0, 8, 2, []),
+])
+def test_groups_fill_the_workers_evenly(n, batch, workers, sizes):
+    from datagen.executors import groups
+
+    tasks = [generator.Task("train", i) for i in range(n)]
+    got = groups(tasks, batch, workers)
+    assert [len(g) for g in got] == sizes
+    assert [t for g in got for t in g] == tasks  # in order, each once
+
+
+def test_groups_of_the_full_recipe():
+    from datagen.executors import groups
+
+    got = groups([generator.Task("train", i) for i in range(1000)], 32, 4)
+    assert len(got) == 32 and {len(g) for g in got} == {31, 32}
