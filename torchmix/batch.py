@@ -53,7 +53,7 @@ from .kernels import dfsph as k_dfsph
 from .kernels import forces as k_forces
 from .kernels import neighbors as k_nbr
 from .scene import Scene, cubic_spline_sigma
-from .solver import WARM_START_SCALE, SimulationError
+from .solver import WARM_START_SCALE, SimulationError, emit_rows
 from .state import State
 
 __all__ = ["BatchedScene", "BatchedState", "BatchError", "step", "rollout"]
@@ -407,15 +407,12 @@ class BatchedSolver:
             return self._capture_stream
         return ops.warp_stream(self.device)
 
-    def _graphs_on(self) -> bool:
-        return bool(USE_GRAPHS)
-
     def _graphed(self, key: Any, run) -> None:
         """Run ``run`` (Warp launches on persistent buffers only) as a captured graph,
         replayed on later calls; eagerly on the first step (it loads the kernels), when
         graphs are off (``USE_GRAPHS``), or where this Warp / driver cannot capture (CPU
         captures need a recent Warp, conditional CUDA graph nodes CUDA 12.4)."""
-        on = self._graphs_on()
+        on = USE_GRAPHS
         graph = self._graphs.get(key) if on else None
         if graph is None and on and self._capture_ok and self._steps > 0:
             graph = self._capture(run)
@@ -470,30 +467,14 @@ class BatchedSolver:
         ``Solver._emit`` does alone); returns the new active rows per scene."""
         active = list(state.active_counts)
         times = state.t.cpu().numpy()  # emitter scenes read the time once per step
-        D = self.D
         for b in self.emitter_scenes:
-            sc, n = self.batch.scenes[b], active[b]
-            t0 = float(times[b])
-            for em in sc.emitters:
-                xe, ve = em.emit(t0, t0 + sc.dt, sc.spacing)
-                m = len(xe)
-                if not m:
-                    continue
-                if n + m > sc.capacity:
-                    err = SimulationError(
-                        f"{self._name(b)}: emitters need {n + m} particles but the scene's "
-                        f"capacity is {sc.capacity}; build the Scene with a larger capacity=")
-                    err.scenes = [b]
-                    raise err
-                r = slice(self.batch.starts[b] + n, self.batch.starts[b] + n + m)
-                x_new[r, :D] = torch.as_tensor(xe, dtype=self.dtype, device=self.device)
-                v_new[r, :D] = torch.as_tensor(ve, dtype=self.dtype, device=self.device)
-                accel_new[r] = 0.0
-                alpha_new[r] = 0.0
-                alpha_new[r, :sc.phase_count] = torch.as_tensor(em.alpha, dtype=self.dtype,
-                                                                device=self.device)
-                n += m
-            active[b] = n
+            try:
+                active[b] = emit_rows(self.batch.scenes[b], float(times[b]),
+                                      self.batch.starts[b], active[b], x_new, v_new,
+                                      accel_new, alpha_new, where=f"{self._name(b)}: ")
+            except SimulationError as err:
+                err.scenes = [b]
+                raise
         return tuple(active)
 
     def _place_bodies(self, times: torch.Tensor) -> None:
@@ -512,7 +493,7 @@ class BatchedSolver:
         """:meth:`_place_bodies`; on CUDA with graphs on, replayed as one captured CUDA
         graph of its torch ops (a few dozen small kernels per body otherwise launched
         from Python every step; the replay runs the same kernels, so the same floats)."""
-        if self.device.type != "cuda" or not self._graphs_on() or not self._body_capture_ok:
+        if self.device.type != "cuda" or not USE_GRAPHS or not self._body_capture_ok:
             self._place_bodies(times)
             return
         if self._body_graph is None and self._steps > 0:

@@ -591,30 +591,43 @@ class Solver:
     def _emit(self, state: State, x_new: torch.Tensor, v_new: torch.Tensor,
               accel_new: torch.Tensor, alpha_new: torch.Tensor) -> int:
         """Append the particles the emitters release during this step (host-scheduled)."""
-        sc, n = self.scene, self.n
-        t0 = float(state.t)  # emitter scenes read the time once per step
-        t1 = t0 + sc.dt
-        for em in sc.emitters:
-            x, v = em.emit(t0, t1, sc.spacing)
-            m = len(x)
-            if not m:
-                continue
-            if n + m > self.N:
-                raise SimulationError(
-                    f"emitters need {n + m} particles but the scene's capacity is {self.N}; "
-                    "build the Scene with a larger capacity="
-                )
-            D = self.D
-            x_new[n:n + m, :D] = torch.as_tensor(x, dtype=self.dtype, device=self.device)
-            v_new[n:n + m, :D] = torch.as_tensor(v, dtype=self.dtype, device=self.device)
-            accel_new[n:n + m] = 0.0
-            alpha_new[n:n + m] = torch.as_tensor(em.alpha, dtype=self.dtype, device=self.device)
-            n += m
-        return n
+        # emitter scenes read the time once per step
+        return emit_rows(self.scene, float(state.t), 0, self.n, x_new, v_new, accel_new,
+                         alpha_new)
 
     def guard_count(self) -> int:
         """Pairs whose separation flux was switched off in the last step (diagnostic)."""
         return int(self._t["guard"].item())
+
+
+def emit_rows(scene: Scene, t0: float, start: int, n: int, x_new: torch.Tensor,
+              v_new: torch.Tensor, accel_new: torch.Tensor, alpha_new: torch.Tensor,
+              where: str = "") -> int:
+    """Write the particles ``scene``'s emitters release in [t0, t0 + dt) s into the rows
+    after its ``n`` active ones (``start`` + n onwards of the step's outputs: x, v [m, m/s]
+    in the first D columns, accel 0, alpha the emitted fractions, 0 beyond the scene's K
+    phases); returns the new active count. SimulationError (prefixed by ``where``) if
+    the scene's capacity is exceeded."""
+    D, K = scene.dim, scene.phase_count
+    dtype, device = x_new.dtype, x_new.device
+    for em in scene.emitters:
+        x, v = em.emit(t0, t0 + scene.dt, scene.spacing)
+        m = len(x)
+        if not m:
+            continue
+        if n + m > scene.capacity:
+            raise SimulationError(
+                f"{where}emitters need {n + m} particles but the scene's capacity is "
+                f"{scene.capacity}; build the Scene with a larger capacity="
+            )
+        r = slice(start + n, start + n + m)
+        x_new[r, :D] = torch.as_tensor(x, dtype=dtype, device=device)
+        v_new[r, :D] = torch.as_tensor(v, dtype=dtype, device=device)
+        accel_new[r] = 0.0
+        alpha_new[r] = 0.0
+        alpha_new[r, :K] = torch.as_tensor(em.alpha, dtype=dtype, device=device)
+        n += m
+    return n
 
 
 def _solver_for(scene: Scene, device: torch.device, dtype: torch.dtype) -> Solver:
