@@ -323,7 +323,6 @@ class BatchedSolver:
         # the pressure solves' per-scene stopping rule, run on the device (converge)
         t["active"] = buf(B, dt=torch.int32)
         t["all_active"] = torch.ones(B, dtype=torch.int32, device=device)
-        t["done"] = buf(B, dt=torch.int32)
         t["it"] = buf(1, dt=torch.int32)
         t["cond"] = buf(1, dt=torch.int32)
         t["err_sum"] = buf(B, dt=torch.float64)
@@ -553,7 +552,7 @@ class BatchedSolver:
         tag = "div" if divergence else "den"
         stats = t["stats"][0 if divergence else 1]
         rule = [t["err_sum"], t["counts"], t[f"tol_{tag}"], t[f"min_{tag}"], t["max_it"],
-                t["it"], t["done"], t["active"], stats]
+                t["it"], t["active"], stats]
 
         def kappa_and_check() -> None:
             # converged scenes are skipped (kappa = error = 0 there)
@@ -569,8 +568,8 @@ class BatchedSolver:
             kappa_and_check()
 
         def solve() -> None:
-            ops.launch(kb.solve_reset, self.B, [], [t["err_sum"], t["it"], t["done"],
-                                                    t["active"], stats],
+            ops.launch(kb.solve_reset, self.B, [], [t["err_sum"], t["it"], t["active"],
+                                                    stats],
                        stream=self._wp_stream(), device=self.wp_device)
             kappa_and_check()
             wp.capture_while(self._w["cond"], iteration, stream=self._wp_stream())

@@ -333,14 +333,12 @@ def build(s):
 def solve_reset(
     err_sum: wp.array(dtype=wp.float64),
     it: wp.array(dtype=wp.int32),
-    done: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
     stats: wp.array2d(dtype=wp.float64),
 ):
-    """Start a solve: every scene live and active, iteration 0, sums and stats 0."""
+    """Start a solve: every scene active, iteration 0, sums and stats 0."""
     b = wp.tid()
     err_sum[b] = wp.float64(0.0)
-    done[b] = 0
     active[b] = 1
     stats[0, b] = wp.float64(0.0)
     stats[1, b] = wp.float64(0.0)
@@ -357,24 +355,22 @@ def converge(
     min_it: wp.array(dtype=wp.int32),
     max_it: wp.array(dtype=wp.int32),
     it: wp.array(dtype=wp.int32),
-    done: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
     stats: wp.array2d(dtype=wp.float64),
     cond: wp.array(dtype=wp.int32),
 ):
     """After iteration ``it[0]``'s kappa: each live scene's mean error ``err_sum / count``;
     a scene meeting its rule (``it >= min_it and err <= tol`` or ``it >= max_it``), or
-    whose error is not finite, stops: ``done = 1``, ``active = 0``, ``stats[0] = it``,
+    whose error is not finite, stops: ``active = 0``, ``stats[0] = it``,
     ``stats[1] = err``, ``stats[2] = 1`` if not finite. Clears the sums, counts the
     iteration, and sets ``cond[0]`` to 1 while a scene is live (dim = 1)."""
     k = it[0]
     live = int(0)
     for b in range(err_sum.shape[0]):
-        if done[b] == 0:
+        if active[b] != 0:
             e = err_sum[b] / wp.max(counts[b], wp.float64(1.0))
             finite = wp.isfinite(e)
             if (not finite) or (k >= min_it[b] and e <= tol[b]) or k >= max_it[b]:
-                done[b] = 1
                 active[b] = 0
                 stats[0, b] = wp.float64(k)
                 stats[1, b] = e
