@@ -1,11 +1,23 @@
-"""Per-particle mixture properties and the SPH density (paper Eq. 5-6, 11)."""
+"""Per-particle mixture properties and the SPH density (paper Eq. 5-6, 11).
+
+Per-scene parameters are tables indexed by the row's scene id ``sid`` (see
+:mod:`torchmix.kernels.neighbors`): ``rho_k`` [B, K] (phases a scene lacks padded with
+a positive density; their alpha is 0, so they add exact zeros), ``use_gamma`` [B],
+the domain ``lo`` / ``hi`` [B].
+"""
 
 from types import SimpleNamespace
 
 import warp as wp
 
 from . import sph
-from .neighbors import HEALTH_NONFINITE, HEALTH_OUTSIDE
+from .neighbors import (
+    HEALTH_NONFINITE,
+    HEALTH_OUT_NONFINITE,
+    HEALTH_OUT_OUTSIDE,
+    HEALTH_OUTSIDE,
+    HEALTH_SIZE,
+)
 
 
 def build(s):
@@ -27,17 +39,20 @@ def build(s):
     @wp.kernel
     def mixture_props(
         alpha: wp.array2d(dtype=s),
-        rho_k: wp.array(dtype=s),
-        use_gamma: int,
+        rho_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
+        use_gamma: wp.array(dtype=wp.int32),
         rho0_out: wp.array(dtype=s),
         gamma_out: wp.array(dtype=s),
     ):
-        """rho0_i = sum_k alpha_ik rho_k and gamma_i = rho0_i sum_k alpha_ik / rho_k."""
+        """rho0_i = sum_k alpha_ik rho_k and gamma_i = rho0_i sum_k alpha_ik / rho_k
+        (1 where the scene's ``use_gamma`` is 0), with the densities of i's scene."""
         i = wp.tid()
-        sums = mixture_sums(alpha, rho_k, i)
+        b = sid[i]
+        sums = mixture_sums(alpha, rho_k[b], i)
         rho0_out[i] = sums[0]
         g = s(1.0)
-        if use_gamma != 0:
+        if use_gamma[b] != 0:
             g = sums[0] * sums[1]
         gamma_out[i] = g
 
@@ -90,22 +105,51 @@ def build(s):
         V0: s,
         h: s,
         sigma: s,
-        lo: V,
-        hi: V,
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
+        lo: wp.array(dtype=V),
+        hi: wp.array(dtype=V),
         rho_hat_out: wp.array(dtype=s),
         health: wp.array(dtype=wp.int32),
     ):
-        """Density ratio rho_i / rho0_i = V0 sum_j W_ij + sum_b V_b W_ib (Eq. 11).
+        """Density ratio rho_i / rho0_i = V0 sum_j W_ij + sum_b V_b W_ib (Eq. 11); 1 for
+        a row not yet emitted.
 
-        Also counts non-finite and out-of-domain particles into ``health``.
+        Also counts non-finite and out-of-domain particles into their scene's ``health``.
         """
         i = wp.tid()
+        if live[i] == 0:
+            rho_hat_out[i] = s(1.0)
+            return
+        b = sid[i]
         rho_hat_out[i] = density_sum(i, x, nbr, count, xb, bnbr, bcount, vol_b, V0, h, sigma)
-        slot = health_slot(x[i], lo, hi)
+        slot = health_slot(x[i], lo[b], hi[b])
         if slot >= 0:
-            wp.atomic_add(health, slot, 1)
+            wp.atomic_add(health, b * HEALTH_SIZE + slot, 1)
+
+    @wp.kernel
+    def check_positions(
+        x: wp.array(dtype=V),
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
+        lo: wp.array(dtype=V),
+        hi: wp.array(dtype=V),
+        health: wp.array(dtype=wp.int32),
+    ):
+        """Counts the step's non-finite and out-of-domain output positions into their
+        scene's ``health`` (HEALTH_OUT_*), so that a step never returns such a state."""
+        i = wp.tid()
+        if live[i] == 0:
+            return
+        b = sid[i]
+        slot = health_slot(x[i], lo[b], hi[b])
+        if slot == HEALTH_NONFINITE:
+            wp.atomic_add(health, b * HEALTH_SIZE + HEALTH_OUT_NONFINITE, 1)
+        elif slot == HEALTH_OUTSIDE:
+            wp.atomic_add(health, b * HEALTH_SIZE + HEALTH_OUT_OUTSIDE, 1)
 
     return SimpleNamespace(mixture_props=mixture_props, density=density,
+                           check_positions=check_positions,
                            mixture_sums=mixture_sums, density_sum=density_sum,
                            health_slot=health_slot)
 

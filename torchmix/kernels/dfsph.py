@@ -247,21 +247,28 @@ def build(s):
         sigma: s,
         dt: s,
         divergence: int,
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
         kappa_out: wp.array(dtype=s),
-        err_out: wp.array(dtype=s),
+        err_sum: wp.array(dtype=wp.float64),
     ):
-        """Stiffness kappa_i of one Jacobi iteration and the error it corrects.
-
-        The per-particle error is reduced by torch (deterministic order, no atomics).
+        """Stiffness kappa_i of one Jacobi iteration; the error it corrects goes into
+        its scene's float64 ``err_sum`` (read and cleared by ``solve.converge``).
+        kappa = 0 in scenes whose solve is over (``active`` 0) and in rows not emitted.
 
         divergence = 0: density solve, error = max(rho_hat + dt Drho_hat/Dt - 1, 0).
         divergence = 1: divergence solve, error = dt * max(Drho_hat/Dt, 0).
         """
         i = wp.tid()
-        ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
-                         dfsph_factor, V0, h, sigma, dt, divergence)
-        kappa_out[i] = ke[0]
-        err_out[i] = ke[1]
+        kap = s(0.0)
+        b = sid[i]
+        if active[b] != 0 and live[i] != 0:
+            ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
+                             dfsph_factor, V0, h, sigma, dt, divergence)
+            kap = ke[0]
+            wp.atomic_add(err_sum, b, wp.float64(ke[1]))
+        kappa_out[i] = kap
 
     @wp.kernel
     def wall_term(
@@ -326,17 +333,29 @@ def build(s):
         h: s,
         sigma: s,
         dt: s,
+        sid: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
+        accumulate: int,
         v: wp.array(dtype=V),
         v_out: wp.array(dtype=V),
+        ksum: wp.array(dtype=s),
     ):
-        """v_out_i = v_i + dt * a_i^pressure (``wall`` from :func:`wall_term`).
+        """v_out_i = v_i + dt * a_i^pressure (``wall`` from :func:`wall_term`) in scenes
+        whose solve goes on (``active``), v_out_i = v_i elsewhere; with ``accumulate``
+        also ksum_i += kappa_i (the warm-start stiffness, fast path only).
 
         ``v_out`` may be the same array as ``v`` (an in-place update: each thread reads
-        and writes only its own particle); the differentiable path passes a new array.
+        and writes only its own particle); the differentiable path passes a new array
+        and ``accumulate`` 0.
         """
         i = wp.tid()
-        acc = pressure_sum(i, x, nbr, count, wall, rho0, kappa, V0, h, sigma)
-        v_out[i] = v[i] - (dt * gamma[i]) * acc
+        if active[sid[i]] != 0:
+            acc = pressure_sum(i, x, nbr, count, wall, rho0, kappa, V0, h, sigma)
+            v_out[i] = v[i] - (dt * gamma[i]) * acc
+            if accumulate != 0:
+                ksum[i] = ksum[i] + kappa[i]
+        else:
+            v_out[i] = v[i]
 
     @wp.kernel
     def pressure_accel(
@@ -360,18 +379,34 @@ def build(s):
 
     @wp.kernel
     def warm_kappa(
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        xb: wp.array(dtype=V),
+        vb: wp.array(dtype=V),
+        bnbr: wp.array2d(dtype=wp.int32),
+        bcount: wp.array(dtype=wp.int32),
+        vol_b: wp.array(dtype=s),
+        rho_hat: wp.array(dtype=s),
+        dfsph_factor: wp.array(dtype=s),
+        V0: s,
+        h: s,
+        sigma: s,
+        dt: s,
         kappa_prev: wp.array(dtype=s),
-        err: wp.array(dtype=s),
         scale: s,
         kappa_out: wp.array(dtype=s),
     ):
         """Warm start of the density solve: ``scale * kappa_prev_i`` where particle i is
-        compressed now (``err_i > 0``, the error of :func:`kappa` before the warm start),
+        compressed now (its density error of :func:`kappa` at velocity ``v`` is > 0),
         else 0: no stale pressure where the fluid has expanded, since the Jacobi
         iterations only add pressure and could not take it back."""
         i = wp.tid()
+        ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
+                         dfsph_factor, V0, h, sigma, dt, 0)
         k = s(0.0)
-        if err[i] > s(0.0):
+        if ke[1] > s(0.0):
             k = scale * kappa_prev[i]
         kappa_out[i] = k
 

@@ -94,24 +94,24 @@ def build(s):
         rho0: wp.array(dtype=s),
         gamma: wp.array(dtype=s),
         tau: wp.array(dtype=M),
+        sid: wp.array(dtype=wp.int32),
         gravity: wp.array(dtype=V),
         nu_h_cs: wp.array(dtype=s),
+        use_mixture: wp.array(dtype=wp.int32),
         V0: s,
         h: s,
         sigma: s,
         dt: s,
-        use_mixture: int,
         v_star_out: wp.array(dtype=V),
     ):
-        """v*_i = v_i + dt (g + visc + div tau_Dm + M_m).
-
-        ``gravity`` [1] and ``nu_h_cs`` [1] (= viscosity h c_s) are 1-element arrays so
-        that their adjoints are returned.
-        """
+        """v*_i = v_i + dt (g + visc + div tau_Dm + M_m) with the gravity, viscosity
+        (``nu_h_cs`` = viscosity h c_s) and mixture flag of i's scene (tables [B], arrays
+        so that their adjoints are returned)."""
         i = wp.tid()
+        b = sid[i]
         v_star_out[i] = nonpressure_velocity(i, x, v, accel, nbr, count, xb, vb, bnbr, bcount,
-                                             vol_b, rho_hat, rho0, gamma, tau, gravity[0],
-                                             nu_h_cs[0], V0, h, sigma, dt, use_mixture)
+                                             vol_b, rho_hat, rho0, gamma, tau, gravity[b],
+                                             nu_h_cs[b], V0, h, sigma, dt, use_mixture[b])
 
     @wp.kernel
     def advect(

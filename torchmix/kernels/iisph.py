@@ -93,24 +93,51 @@ def build(s):
         h: s,
         sigma: s,
         dt: s,
-        omega: s,
+        omega: wp.array(dtype=s),
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
         kappa_out: wp.array(dtype=s),
-        err_out: wp.array(dtype=s),
+        err_sum: wp.array(dtype=wp.float64),
     ):
-        """One relaxed Jacobi update; err_out = max(predicted rho_hat - 1, 0) of kappa_in."""
+        """One relaxed Jacobi update (relaxation ``omega`` [B]) in scenes whose solve goes
+        on (``active``; elsewhere kappa_out = kappa_in); the error max(predicted rho_hat - 1, 0) of kappa_in goes
+        into the scene's float64 ``err_sum``."""
         i = wp.tid()
+        b = sid[i]
+        if active[b] == 0 or live[i] == 0:
+            kappa_out[i] = kappa_in[i]
+            return
         acc = displacement_divergence(i, x, nbr, count, xb, bnbr, bcount, vol_b, a_p, V0, h,
                                       sigma)
         rho_pred = rho_adv[i] + dt * dt * acc
-        err_out[i] = wp.max(rho_pred - s(1.0), s(0.0))
+        wp.atomic_add(err_sum, b, wp.float64(wp.max(rho_pred - s(1.0), s(0.0))))
         kap = s(0.0)
         f = dfsph_factor[i]
         if f > s(0.0):
             # a_ii = -dt^2 / f  ->  kappa += omega (1 - rho_pred) / a_ii
-            kap = wp.max(kappa_in[i] + omega * (rho_pred - s(1.0)) * f / (dt * dt), s(0.0))
+            kap = wp.max(kappa_in[i] + omega[b] * (rho_pred - s(1.0)) * f / (dt * dt), s(0.0))
         kappa_out[i] = kap
 
-    return SimpleNamespace(advected_density=advected_density, jacobi=jacobi)
+    @wp.kernel
+    def adopt(
+        sid: wp.array(dtype=wp.int32),
+        active: wp.array(dtype=wp.int32),
+        kappa_next: wp.array(dtype=s),
+        kappa: wp.array(dtype=s),
+        kappa_out: wp.array(dtype=s),
+    ):
+        """kappa_out = kappa_next in scenes whose solve goes on after the convergence
+        test, kappa elsewhere (a scene that stopped keeps the stiffness it was tested
+        with, as the solve alone breaks before taking the update). ``kappa_out`` may be
+        ``kappa`` (in place)."""
+        i = wp.tid()
+        if active[sid[i]] != 0:
+            kappa_out[i] = kappa_next[i]
+        else:
+            kappa_out[i] = kappa[i]
+
+    return SimpleNamespace(advected_density=advected_density, jacobi=jacobi, adopt=adopt)
 
 
 F32 = build(wp.float32)

@@ -24,6 +24,10 @@ change -alpha_k div u_m of the non-divergence-free mixture velocity is ignored, 
 that work), then negative fractions are clamped and each particle's fractions are
 rescaled to sum to one, which does not conserve phase volume (paper section 3).
 Its diffusion stress is tau = -sum_k c_k u_mk0 u_mk0^T and it has no M_m term.
+
+Per-scene parameters are tables indexed by the row's scene id ``sid``: ``rho_k``
+[B, K], ``gravity`` [B], ``Cm``, ``Dm`` [B] and ``mix`` [B] (0: the scene runs no
+mixture model, its fractions pass through and its stress is 0).
 """
 
 from types import SimpleNamespace
@@ -65,14 +69,21 @@ def build(s):
         alpha: wp.array2d(dtype=s),
         accel: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
-        rho_k: wp.array(dtype=s),
+        rho_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
         gravity: wp.array(dtype=V),
         Cm: wp.array(dtype=s),
+        mix: wp.array(dtype=wp.int32),
         tau_out: wp.array(dtype=M),
     ):
-        """tau_Dm,i = -sum_k alpha_ik u_mk0,i u_mk0,i^T (a 3x3 tensor per particle)."""
+        """tau_Dm,i = -sum_k alpha_ik u_mk0,i u_mk0,i^T (a 3x3 tensor per particle; 0 in a
+        scene without the mixture model)."""
         i = wp.tid()
-        tau_out[i] = drift_tau(i, alpha, accel, rho0, rho_k, gravity[0], Cm[0])
+        b = sid[i]
+        tau = M()
+        if mix[b] != 0:
+            tau = drift_tau(i, alpha, accel, rho0, rho_k[b], gravity[b], Cm[b])
+        tau_out[i] = tau
 
     @wp.func
     def pair_separation_ok(
@@ -180,10 +191,12 @@ def build(s):
         count: wp.array(dtype=wp.int32),
         rho_hat: wp.array(dtype=s),
         rho0: wp.array(dtype=s),
-        rho_k: wp.array(dtype=s),
+        rho_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
         gravity: wp.array(dtype=V),
         Cm: wp.array(dtype=s),
         Dm: wp.array(dtype=s),
+        mix: wp.array(dtype=wp.int32),
         V0: s,
         h: s,
         sigma: s,
@@ -194,11 +207,17 @@ def build(s):
         """alpha_out = clamp/renormalise(alpha + dt * sum_j (separation + diffusion fluxes)).
 
         Every pair term is computed from symmetric expressions so that the flux i<-j is
-        exactly the negative of j<-i, which conserves each phase's total volume.
+        exactly the negative of j<-i, which conserves each phase's total volume. A scene
+        without the mixture model keeps its fractions.
         """
         i = wp.tid()
-        change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k,
-                              gravity[0], Cm[0], Dm[0], V0, h, sigma, dt, guard_count)
+        b = sid[i]
+        if mix[b] == 0:
+            for kk in range(alpha.shape[1]):
+                alpha_out[i, kk] = alpha[i, kk]
+            return
+        change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k[b],
+                              gravity[b], Cm[b], Dm[b], V0, h, sigma, dt, guard_count)
         write_exchange(i, alpha, change, alpha_out)
 
     GV = wp.types.vector(3, s)
@@ -245,10 +264,12 @@ def build(s):
         grad_alpha: wp.array2d(dtype=GV),
         accel: wp.array(dtype=V),
         rho0: wp.array(dtype=s),
-        rho_k: wp.array(dtype=s),
+        rho_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
         gravity: wp.array(dtype=V),
         Cm: wp.array(dtype=s),
         Dm: wp.array(dtype=s),
+        mix: wp.array(dtype=wp.int32),
         flux_out: wp.array2d(dtype=GV),
         tau_out: wp.array(dtype=M),
     ):
@@ -261,18 +282,25 @@ def build(s):
         """
         i = wp.tid()
         K = alpha.shape[1]
+        b = sid[i]
+        if mix[b] == 0:  # no mixture model in this scene: no flux, no stress
+            for kk in range(K):
+                flux_out[i, kk] = GV()
+            tau_out[i] = M()
+            return
+        rk = rho_k[b]
         rm = rho0[i]
-        dm = Dm[0]
-        w = Cm[0] * (gravity[0] - accel[i])
-        sums = ren_sums(alpha, grad_alpha, rho_k, rm, i)
+        dm = Dm[b]
+        w = Cm[b] * (gravity[b] - accel[i])
+        sums = ren_sums(alpha, grad_alpha, rk, rm, i)
         rbar = sums[3]
         mean_g = V(sums[0], sums[1], sums[2])
         tau = M()
         for kk in range(K):
             ak = alpha[i, kk]
-            u0 = ((rho_k[kk] - rbar) / rm) * w
+            u0 = ((rk[kk] - rbar) / rm) * w
             flux_out[i, kk] = ak * u0 - dm * (grad_alpha[i, kk] - ak * mean_g)
-            tau = tau - (ak * rho_k[kk] / rm) * wp.outer(u0, u0)
+            tau = tau - (ak * rk[kk] / rm) * wp.outer(u0, u0)
         tau_out[i] = tau
 
     @wp.func
@@ -313,10 +341,17 @@ def build(s):
         h: s,
         sigma: s,
         dt: s,
+        sid: wp.array(dtype=wp.int32),
+        mix: wp.array(dtype=wp.int32),
         alpha_out: wp.array2d(dtype=s),
     ):
-        """alpha_out = rescale(clamp(alpha - dt div(alpha u_mk))) (Ren et al. 2014)."""
+        """alpha_out = rescale(clamp(alpha - dt div(alpha u_mk))) (Ren et al. 2014); a
+        scene without the mixture model keeps its fractions."""
         i = wp.tid()
+        if mix[sid[i]] == 0:
+            for kk in range(alpha.shape[1]):
+                alpha_out[i, kk] = alpha[i, kk]
+            return
         change = ren_exchange_sum(i, x, alpha, flux, nbr, count, rho_hat, V0, h, sigma, dt)
         total = clamped_total(alpha, i, change, 0)
         for kk in range(alpha.shape[1]):

@@ -1,4 +1,13 @@
-"""Fixed-capacity neighbour lists from a Warp hash grid (rebuilt every step)."""
+"""Fixed-capacity neighbour lists from a grouped Warp hash grid (rebuilt every step).
+
+The engine stacks B >= 1 scenes into one set of arrays; every fluid row carries its
+scene id ``sid``. The grid is *grouped* by scene id, so a query visits only its own
+scene's points: scenes may overlap in space and keep their own coordinates, and each
+gets exactly the lists (same order) it gets alone. Rows an emitter has not filled yet
+(``live`` 0) sit in group B: no neighbours, never a neighbour.
+
+Health counters are per scene: ``health[sid * HEALTH_SIZE + slot]``.
+"""
 
 from types import SimpleNamespace
 
@@ -8,7 +17,9 @@ HEALTH_FLUID_OVERFLOW = 0
 HEALTH_BOUNDARY_OVERFLOW = 1
 HEALTH_NONFINITE = 2
 HEALTH_OUTSIDE = 3
-HEALTH_SIZE = 4
+HEALTH_OUT_NONFINITE = 4  # the step's output positions (checked before it returns)
+HEALTH_OUT_OUTSIDE = 5
+HEALTH_SIZE = 6
 
 
 def build(s):
@@ -25,6 +36,8 @@ def build(s):
         grid: wp.uint64,
         x_query: wp.array(dtype=V),
         x_points: wp.array(dtype=V),
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
         h: s,
         exclude_self: int,
         health_slot: int,
@@ -32,12 +45,18 @@ def build(s):
         count_out: wp.array(dtype=wp.int32),
         health: wp.array(dtype=wp.int32),
     ):
-        """Indices j with |x_query[i] - x_points[j]| < h into nbr_out[i, :capacity]."""
+        """Indices j of the query's own scene (grid group ``sid[i]``) with
+        |x_query[i] - x_points[j]| < h into nbr_out[i, :capacity]; none for a row not
+        yet emitted (``live`` 0)."""
         i = wp.tid()
+        if live[i] == 0:
+            count_out[i] = 0
+            return
         p = x_query[i]
+        b = sid[i]
         cap = nbr_out.shape[1]
         pf = wp.vec3(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
-        query = wp.hash_grid_query(grid, pf, wp.float32(h))
+        query = wp.hash_grid_query(grid, pf, wp.float32(h), int(b))
         j = int(0)
         c = int(0)
         h2 = h * h
@@ -49,7 +68,7 @@ def build(s):
                         nbr_out[i, c] = wp.int32(j)
                     c += 1
         if c > cap:
-            wp.atomic_add(health, health_slot, 1)
+            wp.atomic_add(health, b * HEALTH_SIZE + health_slot, 1)
             c = cap
         count_out[i] = wp.int32(c)
 

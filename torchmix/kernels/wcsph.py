@@ -16,18 +16,25 @@ def build(s):
     def tait_kappa(
         rho_hat: wp.array(dtype=s),
         rho0: wp.array(dtype=s),
-        c2: s,
+        sid: wp.array(dtype=wp.int32),
+        live: wp.array(dtype=wp.int32),
+        c2: wp.array(dtype=s),
         kappa_out: wp.array(dtype=s),
-        err_out: wp.array(dtype=s),
+        err_sum: wp.array(dtype=wp.float64),
     ):
-        """kappa = p / rho^2 from the Tait equation; err_out = max(rho_hat - 1, 0)."""
+        """kappa = p / rho^2 from the Tait equation with the squared sound speed ``c2``
+        [B] of i's scene; max(rho_hat - 1, 0) goes into the scene's ``err_sum``."""
         i = wp.tid()
+        if live[i] == 0:
+            kappa_out[i] = s(0.0)
+            return
+        b = sid[i]
         r = rho_hat[i]
         r7 = r * r * r * r * r * r * r
-        p = wp.max(rho0[i] * c2 / s(7.0) * (r7 - s(1.0)), s(0.0))
+        p = wp.max(rho0[i] * c2[b] / s(7.0) * (r7 - s(1.0)), s(0.0))
         rho = rho0[i] * r
         kappa_out[i] = p / (rho * rho)
-        err_out[i] = wp.max(r - s(1.0), s(0.0))
+        wp.atomic_add(err_sum, b, wp.float64(wp.max(r - s(1.0), s(0.0))))
 
     return SimpleNamespace(tait_kappa=tait_kappa)
 

@@ -1,0 +1,869 @@
+"""The one engine: B >= 1 scenes advanced by one set of kernel launches per step.
+
+``torchmix.step`` runs a scene as a batch of one; ``torchmix.batch.step`` runs many.
+The particles of the B scenes are stacked into one set of arrays (scene b owns rows
+``[starts[b], starts[b] + counts[b])``); every row carries its scene id ``sid`` and
+per-scene parameters are tables indexed by it (:mod:`torchmix.kernels`). Neighbours
+come from a hash grid grouped by scene, so each scene sees exactly the neighbour lists
+it sees alone and keeps its own coordinates: a scene stepped in a batch gives the same
+floats as stepped alone.
+
+One step (the paper's Algorithms), all on the device of the state:
+
+1. neighbours (fluid-fluid and fluid-boundary lists, hash grid rebuilt every step)
+2. mixture properties rho0, gamma (Eq. 5-6); density (Eq. 11); walls' term; factor
+3. the pressure solver's divergence solve (DFSPH: v(t) made divergence free)
+4. non-pressure accelerations: gravity, viscosity (Eq. 13), the mixture model's stress
+   (dfmm: div tau_Dm, Eq. 12, and M_m, Eq. 9) -> predicted velocity
+5. the pressure solver's density solve (DFSPH, IISPH) or equation of state (WCSPH)
+6. advect: x(t+dt) = x(t) + dt v(t+dt)
+7. the mixture model's phase step (dfmm: Algorithm 2)
+8. health of the output (positions finite and inside the domain), read with the
+   solves' statistics once per step: a step never returns a state that fails it.
+
+Pressure solvers (:mod:`torchmix.pressure`) and mixture models
+(:mod:`torchmix.mixture`) are strategies registered by name; this module branches on
+neither. Pressure solves converge per scene: a scene that meets its own stopping rule
+is frozen while the others iterate; the rule runs on the device, so a solve is a
+device-side loop, captured once as a Warp graph and replayed (``USE_GRAPHS``) where no
+gradient is recorded. When autograd records (grad mode and a state tensor or
+parameter requires grad) every intermediate is a new tensor, the loop reads its
+condition on the host each iteration, and the iteration counts of a step are kept so
+that a checkpoint replays exactly the same iterations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import warp as wp
+
+from . import mixture as mixture_models
+from . import ops
+from . import pressure as pressure_solvers
+from .kernels import density as k_density
+from .kernels import dfsph as k_dfsph
+from .kernels import forces as k_forces
+from .kernels import mixture as k_mixture
+from .kernels import neighbors as k_nbr
+from .kernels import solve as k_solve
+from .scene import Scene, cubic_spline_sigma
+
+__all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
+           "emit_rows", "engine_for", "step_frame"]
+
+# The pressure solves as captured Warp graphs: a device-side loop (wp.capture_while) with
+# no host round trip per iteration; same floats as the eager solve (it replays the same
+# launches). TORCHMIX_GRAPHS unset, "auto" or "1": on (CPU and CUDA); "0": never (eager,
+# one host read of the loop flag per Jacobi iteration).
+USE_GRAPHS: bool = os.environ.get("TORCHMIX_GRAPHS", "auto") != "0"
+
+BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
+"""Scene fields every scene of one engine shares (the step's structure and kernels'
+by-value arguments); everything else may differ per scene."""
+
+
+class SimulationError(RuntimeError):
+    """The simulation became invalid (NaN, particles escaped, neighbour overflow).
+
+    Raised by a batched step, ``scenes`` lists the indices of the scenes that failed;
+    the other scenes' input states are still good."""
+
+    scenes: list[int]
+
+
+class BatchError(ValueError):
+    """The scenes (or states) cannot be stepped together; the message says why."""
+
+
+@dataclass(frozen=True)
+class Params:
+    """Physical parameters read at every step (so a Simulator can change them).
+
+    Tensors on the engine's device and dtype, differentiable when they come from a
+    Simulator, one row per scene: ``densities`` [B, K] (or [K] for one scene) kg/m^3,
+    ``Cm`` [B] s, ``Dm`` [B] m^2/s, ``viscosity`` [B] (dimensionless) and ``gravity``
+    [B, 3] m/s^2 (zero-padded to 3).
+    """
+
+    densities: torch.Tensor
+    Cm: torch.Tensor
+    Dm: torch.Tensor
+    viscosity: torch.Tensor
+    gravity: torch.Tensor
+
+    @staticmethod
+    def make(densities: Any, Cm: Any, Dm: Any, viscosity: Any, gravity: Any,
+             device: torch.device, dtype: torch.dtype) -> Params:
+        """One scene's Params from numbers or tensors (tensors keep their history)."""
+        def cv(val: Any) -> torch.Tensor:
+            if isinstance(val, torch.Tensor):
+                return val.to(device=device, dtype=dtype)
+            return torch.as_tensor(val, dtype=dtype, device=device)
+
+        g = cv(gravity).reshape(-1)
+        g = torch.nn.functional.pad(g, (0, 3 - g.shape[0])).reshape(1, 3)
+        return Params(cv(densities).reshape(-1).contiguous(), cv(Cm).reshape(1),
+                      cv(Dm).reshape(1), cv(viscosity).reshape(1), g.contiguous())
+
+    @staticmethod
+    def from_scene(scene: Scene, device: torch.device, dtype: torch.dtype) -> Params:
+        return Params.make(scene.densities, scene.Cm, scene.Dm, scene.viscosity,
+                           scene.gravity, device, dtype)
+
+    @staticmethod
+    def stack(params: Sequence[Params], phases: int) -> Params:
+        """One row per scene: densities padded to ``phases`` columns with the scene's
+        first density (a padded phase has alpha = 0 everywhere and adds exact zeros)."""
+        rows = []
+        for p in params:
+            d = p.densities.reshape(-1)
+            pad = phases - d.shape[0]
+            rows.append(torch.cat([d, d[:1].detach().expand(pad)]) if pad else d)
+        return Params(torch.stack(rows), torch.cat([p.Cm.reshape(-1) for p in params]),
+                      torch.cat([p.Dm.reshape(-1) for p in params]),
+                      torch.cat([p.viscosity.reshape(-1) for p in params]),
+                      torch.cat([p.gravity.reshape(-1, 3) for p in params]))
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.densities, self.Cm, self.Dm, self.viscosity, self.gravity)
+
+
+@dataclass
+class Frame:
+    """What the engine steps: the stacked rows of its scenes.
+
+    ``x``, ``v``, ``accel`` [N, D] (m, m/s, m/s^2), ``alpha`` [N, K] (K the largest
+    phase count), ``kappa`` [N] (the warm-start stiffness, or None), ``t`` [B] float64
+    (s), ``active`` the active rows of each scene (the first ``active[b]`` of its
+    capacity), ``info`` one dict per scene (the solves' statistics of the step that
+    made the frame)."""
+
+    x: torch.Tensor
+    v: torch.Tensor
+    alpha: torch.Tensor
+    accel: torch.Tensor
+    kappa: torch.Tensor | None
+    t: torch.Tensor
+    active: tuple[int, ...]
+    info: list = field(default_factory=list)
+
+    def tensors(self) -> tuple:
+        return (self.x, self.v, self.alpha, self.accel, self.kappa)
+
+
+def _vec3(values) -> tuple[float, float, float]:
+    v = tuple(float(c) for c in values) + (0.0,) * (3 - len(values))
+    return v[:3]
+
+
+def check_batchable(scenes: Sequence[Scene]) -> str:
+    """Raise BatchError unless ``scenes`` can share one engine; returns the name of the
+    batch's mixture model."""
+    if not scenes:
+        raise BatchError("need at least one scene")
+    s0 = scenes[0]
+    mixes = set()
+    for b, sc in enumerate(scenes):
+        if not isinstance(sc, Scene):
+            raise BatchError(f"scenes[{b}] is not a torchmix.Scene")
+        for name in BATCH_SHARED:
+            if getattr(sc, name) != getattr(s0, name):
+                raise BatchError(
+                    f"scenes[{b}] ({sc.name}) has {name}={getattr(sc, name)!r} but "
+                    f"scenes[0] has {getattr(s0, name)!r}; a batch shares {name} (step "
+                    "such scenes in separate batches)")
+        if sc.phase_count > 1 and sc.mixture != "none":
+            mixes.add(sc.mixture)
+    if len(mixes) > 1:
+        raise BatchError(f"the scenes use the mixture models {sorted(mixes)}; a batch runs "
+                         "one (step them in separate batches)")
+    return mixes.pop() if mixes else "none"
+
+
+class _Step:
+    """Per-step launch context: whether autograd records, and the pressure iterations.
+
+    ``new(name)`` is where an op writes: the engine's preallocated buffer on the fast
+    path, a new zero tensor shaped like it when recording for autograd, so that nothing
+    autograd saved is written again. ``iterations`` holds each solve's per-scene
+    iteration counts, replayed exactly when a checkpoint recomputes the step.
+    """
+
+    def __init__(self, engine: Engine, grad: bool, pressure_gradient: str,
+                 iterations: dict | None) -> None:
+        self.e, self.grad, self.pressure_gradient = engine, grad, pressure_gradient
+        self.iterations = {} if iterations is None else iterations
+        self.err: torch.Tensor | None = None  # the error sums of the latest test
+        self.live = engine._t["live"].clone() if grad else engine._t["live"]
+
+    def op(self, kernel, inputs: list, outputs: list) -> tuple:
+        return ops.launch(kernel, self.e.N, inputs, outputs, stream=self.e._wp_stream(),
+                          device=self.e.wp_device)
+
+    def new(self, name: str) -> torch.Tensor:
+        buf = self.e._t[name]
+        return torch.zeros_like(buf) if self.grad else buf
+
+    def active(self) -> torch.Tensor:
+        """The scenes whose solve goes on, as the next launch must see them (recording:
+        a copy, since the stopping rule updates the buffer after autograd saved it)."""
+        a = self.e._t["active"]
+        return a.clone() if self.grad else a
+
+    def err_sum(self) -> torch.Tensor:
+        """Where the next launch adds its per-scene errors (read by the stopping rule)."""
+        self.err = self.new("err_sum")
+        return self.err
+
+
+class Engine:
+    """Preallocated buffers, per-scene tables and strategies of B scenes on one device.
+
+    Buffers are allocated once; a step without gradients allocates only its output
+    tensors, a step that records gradients every intermediate afresh. Built by
+    :func:`engine_for` (cached per scenes, device and dtype).
+    """
+
+    def __init__(self, scenes: Sequence[Scene], device: torch.device,
+                 dtype: torch.dtype) -> None:
+        scenes = tuple(scenes)
+        mixture_name = check_batchable(scenes)
+        self.scenes, self.device, self.dtype = scenes, device, dtype
+        self.wp_device = wp.device_from_torch(device)
+        f64 = dtype == torch.float64
+        self.s = wp.float64 if f64 else wp.float32
+        pick = (lambda m: m.F64) if f64 else (lambda m: m.F32)
+        self.kn, self.kd, self.kp = pick(k_nbr), pick(k_density), pick(k_dfsph)
+        self.kf, self.km, self.ks = pick(k_forces), pick(k_mixture), pick(k_solve)
+        self.pick = pick
+        self.V = wp.types.vector(3, self.s)
+        s0 = scenes[0]
+        self.counts = tuple(sc.capacity for sc in scenes)
+        self.starts = tuple(int(c) for c in np.concatenate([[0], np.cumsum(self.counts)[:-1]]))
+        self.bcounts = tuple(sc.boundary_count for sc in scenes)
+        self.bstarts = tuple(int(c) for c in np.concatenate([[0], np.cumsum(self.bcounts)[:-1]]))
+        B, N = len(scenes), int(sum(self.counts))
+        K = max(sc.phase_count for sc in scenes)
+        D, Nb = s0.dim, int(sum(self.bcounts))
+        self.B, self.N, self.K, self.D, self.Nb = B, N, K, D, Nb
+        self.h = s0.h
+        self.sigma = cubic_spline_sigma(D, self.h)
+        self.V0 = s0.rest_volume
+        self.dt = s0.dt
+        self.warm = s0.warm_start
+        self._t: dict[str, torch.Tensor] = {}
+        self._w: dict[str, Any] = {}
+        t = self._t
+        for name in ("x", "v", "accel", "v_div", "v_star", "x_new", "accel_new", "wall"):
+            self.buffer(name, N, 3)
+        self.buffer("alpha", N, K)
+        self.buffer("alpha_new", N, K)
+        for name in ("rho0", "gamma", "rho_hat", "factor", "kappa", "kappa_sum"):
+            self.buffer(name, N)
+        self.buffer("tau", N, 3, 3)
+        self.buffer("nbr", N, max(sc.max_neighbors for sc in scenes), dtype=torch.int32)
+        self.buffer("count", N, dtype=torch.int32)
+        self.buffer("bnbr", N, max(sc.max_boundary_neighbors for sc in scenes),
+                    dtype=torch.int32)
+        self.buffer("bcount", N, dtype=torch.int32)
+        self.buffer("health", B * k_nbr.HEALTH_SIZE, dtype=torch.int32)
+        self.buffer("guard", 1, dtype=torch.int32)
+        self.buffer("xf", N, 3, dtype=torch.float32)
+        self.buffer("xb", Nb, 3)
+        self.buffer("vb", Nb, 3)
+        self.buffer("xbf", Nb, 3, dtype=torch.float32)
+        sid = np.concatenate([np.full(c, b) for b, c in enumerate(self.counts)])
+        bsid = np.concatenate([np.full(c, b) for b, c in enumerate(self.bcounts)])
+        self.table("sid", sid, torch.int32)
+        self.table("bsid", bsid, torch.int32)
+        self._sid_np = sid.astype(np.int32)
+        # rows an emitter has not filled yet: live 0, grid group B (never a neighbour)
+        self.buffer("live", N, dtype=torch.int32)
+        self.buffer("gid", N, dtype=torch.int32)
+        self._rows: tuple[int, ...] | None = None
+        self.emitter_scenes = [b for b, sc in enumerate(scenes) if sc.emitters]
+        self.body_scenes = [b for b, sc in enumerate(scenes) if sc.bodies]
+        vols = []
+        for b, sc in enumerate(scenes):
+            x, v, _ = sc.boundary_state(torch.zeros((), dtype=torch.float64), device, dtype)
+            r = slice(self.bstarts[b], self.bstarts[b] + self.bcounts[b])
+            t["xb"][r, :D] = x
+            t["vb"][r, :D] = v
+            vols += [sc.boundary.volume] + [bd.volume for bd in sc.bodies]
+        self.table("vol_b", np.concatenate(vols) if vols else np.zeros(0))
+        t["xbf"].copy_(t["xb"])
+        # strategies
+        self.mixture = mixture_models.get(mixture_name)(self)
+        self.pressure = pressure_solvers.get(s0.solver)(self)
+        flags = np.array([self.mixture.flags(sc) for sc in scenes], np.int32).reshape(B, 2)
+        self.table("use_gamma", flags[:, 0], torch.int32)
+        self.table("mix", flags[:, 1], torch.int32)
+        self.params0 = Params.stack([Params.from_scene(sc, device, dtype) for sc in scenes], K)
+        self._nu_scale = [sc.h * float(sc.sound_speed) for sc in scenes]
+        self._tables0 = self._param_tables(self.params0)
+        lo, hi = [], []
+        for sc in scenes:
+            a, b_ = _vec3(sc.domain[0]), _vec3(sc.domain[1])
+            if D == 2:  # the plane z = 0
+                a, b_ = (a[0], a[1], -self.h), (b_[0], b_[1], self.h)
+            lo.append(a)
+            hi.append(b_)
+        self.table("lo", lo)
+        self.table("hi", hi)
+        # the pressure solves' per-scene stopping rule, run on the device (solve.converge)
+        self.buffer("active", B, dtype=torch.int32)
+        t["all_active"] = torch.ones(B, dtype=torch.int32, device=device)
+        self.buffer("it", 1, dtype=torch.int32)
+        self.buffer("cond", 1, dtype=torch.int32)
+        self.buffer("err_sum", B, dtype=torch.float64)
+        self.buffer("counts", B, dtype=torch.float64)  # active rows per scene (_set_rows)
+        # per solve (0 divergence, 1 density): iterations, final error, 1 if not finite
+        self.buffer("stats", 2, 3, B, dtype=torch.float64)
+        self._graphs: dict[Any, Any] = {}
+        self._capture_ok = True
+        self._capture_stream = None  # CUDA: captures run on a side stream
+        self._body_graph = None  # CUDA: the body motions as a torch CUDA graph
+        self._body_capture_ok = True
+        self._steps = 0
+        dims = (128, 128, 128) if D == 3 else (256, 256, 1)
+        self.grid = wp.HashGrid(*dims, device=self.wp_device)
+        self.bgrid = None
+        if Nb:
+            self.bgrid = wp.HashGrid(*dims, device=self.wp_device)
+            with self._stream_scope():
+                self.bgrid.build(self._w["xbf"], float(self.h), groups=self._w["bsid"])
+
+    # -- buffers and tables ----------------------------------------------------------
+    def buffer(self, name: str, *shape: int, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A zeroed persistent buffer ``name`` (the strategies' scratch too), with its
+        Warp view cached for the launches."""
+        tensor = torch.zeros(shape, dtype=self.dtype if dtype is None else dtype,
+                             device=self.device)
+        return self._register(name, tensor)
+
+    def table(self, name: str, values: Any, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """A per-scene (or per-row) constant table from ``values``."""
+        tensor = torch.as_tensor(np.asarray(values), dtype=self.dtype if dtype is None
+                                 else dtype, device=self.device).contiguous()
+        return self._register(name, tensor)
+
+    def _register(self, name: str, tensor: torch.Tensor) -> torch.Tensor:
+        self._t[name] = tensor
+        if name in ("xf", "xbf"):  # the hash grids' float32 points
+            view = wp.vec3
+        elif tensor.is_floating_point() and tensor.dim() == 2 and tensor.shape[1] == 3:
+            view = self.V
+        elif tensor.is_floating_point() and tensor.dim() == 3 and tensor.shape[1:] == (3, 3):
+            view = self.km.M
+        else:
+            view = wp.dtype_from_torch(tensor.dtype)
+        self._w[name] = ops.cache_view(tensor, view)
+        return tensor
+
+    def _param_tables(self, p: Params) -> dict[str, torch.Tensor]:
+        """The kernels' per-scene tables of ``p``: rho_k [B, K], Cm, Dm, nu (viscosity
+        h c_s, rounded per scene as a tensor times a float) [B], gravity [B, 3]."""
+        B = self.B
+        rho_k = p.densities.reshape(B, -1)
+        nu = torch.cat([p.viscosity[b:b + 1] * self._nu_scale[b] for b in range(B)]) \
+            if B > 1 else p.viscosity * self._nu_scale[0]
+        tabs = dict(rho_k=rho_k.contiguous(), Cm=p.Cm.contiguous(), Dm=p.Dm.contiguous(),
+                    nu=nu.contiguous(), gravity=p.gravity.reshape(B, 3).contiguous())
+        if not any(v.requires_grad for v in tabs.values()):
+            for k, v in tabs.items():
+                ops.cache_view(v, self.V if k == "gravity" else wp.dtype_from_torch(v.dtype))
+        return tabs
+
+    # -- launches, streams, graphs -----------------------------------------------------
+    def _stream_scope(self):
+        """Warp's stream = PyTorch's current stream (the hash-grid builds run on it)."""
+        if self.device.type == "cuda":
+            return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+        return wp.ScopedDevice(self.wp_device)
+
+    def _wp_stream(self):
+        """The Warp stream launches go to: PyTorch's current one, or the capture stream
+        while a graph is being captured (None on the CPU)."""
+        if self._capture_stream is not None:
+            return self._capture_stream
+        return ops.warp_stream(self.device)
+
+    def control(self, kernel, dim: int, inputs: list, outputs: list) -> None:
+        """A launch of the solves' control kernels (never recorded for autograd)."""
+        with torch.no_grad():
+            ops.launch(kernel, dim, inputs, outputs, stream=self._wp_stream(),
+                       device=self.wp_device)
+
+    def _graphed(self, key: Any, run) -> None:
+        """Run ``run`` (Warp launches on persistent buffers only) as a captured graph,
+        replayed on later calls; eagerly on the first step (it loads the kernels), when
+        graphs are off (``USE_GRAPHS``), or where this Warp / driver cannot capture (CPU
+        captures need a recent Warp, conditional CUDA graph nodes CUDA 12.4)."""
+        on = USE_GRAPHS
+        graph = self._graphs.get(key) if on else None
+        if graph is None and on and self._capture_ok and self._steps > 0:
+            graph = self._capture(run)
+            if graph is not None:
+                self._graphs[key] = graph
+        if graph is None:
+            run()
+        elif self.device.type == "cuda":
+            wp.capture_launch(graph, stream=self._wp_stream())
+        else:
+            wp.capture_launch(graph)
+
+    def _capture(self, run):
+        if self.device.type == "cuda":
+            # the legacy default stream cannot be captured: capture on a side stream (the
+            # graph is then launched on PyTorch's current stream, in its order)
+            side = wp.Stream(self.wp_device)
+            cap = wp.ScopedCapture(stream=side)
+        else:
+            side, cap = None, wp.ScopedCapture(device=self.wp_device)
+        try:
+            with ops.capturing(), cap:
+                self._capture_stream = side
+                run()
+            return cap.graph
+        except Exception as exc:  # noqa: BLE001 - any failure: fall back to eager solves
+            self._capture_ok = False
+            warnings.warn(f"torchmix: cannot capture the pressure solve as a graph on "
+                          f"{self.device} ({type(exc).__name__}: {exc}); it runs with one host "
+                          "check per iteration instead", RuntimeWarning, stacklevel=3)
+            return None
+        finally:
+            self._capture_stream = None
+
+    def solve(self, c: _Step, key: str, rule: tuple, first, body, graph_key: Any = ()) -> None:
+        """A pressure solve iterated per scene until each meets its stopping rule.
+
+        ``first()`` runs the launches before the first test, ``body()`` one iteration;
+        each ends with a launch that adds every scene's error into ``c.err_sum()``.
+        ``rule`` = (tol [B] float64, min_it [B] int32, max_it [B] int32) tables. The
+        counts and final errors land in ``stats[0 if key == "divergence" else 1]``;
+        recording replays the counts of ``c.iterations[key]`` when it has them.
+        """
+        t = self._t
+        stats = t["stats"][0 if key == "divergence" else 1]
+        fixed = c.iterations.get(key)
+        if fixed is not None:  # replay: exactly these counts (tol -1: never met early)
+            counts = torch.as_tensor(fixed, dtype=torch.int32, device=self.device)
+            rule = (torch.full((self.B,), -1.0, dtype=torch.float64, device=self.device),
+                    counts, counts)
+        tol, min_it, max_it = rule
+
+        def reset() -> None:
+            self.control(k_solve.solve_reset, self.B, [], [t["err_sum"], t["it"], t["active"],
+                                                           stats])
+
+        def test() -> None:
+            self.control(k_solve.converge, 1, [c.err, t["counts"], tol, min_it, max_it,
+                                               t["it"], t["active"], stats], [t["cond"]])
+
+        if body is None:  # one test, no iterations (WCSPH records its error)
+            reset()
+            first()
+            test()
+            return
+        if not c.grad:
+            def run() -> None:
+                reset()
+                first()
+                test()
+
+                def iteration() -> None:
+                    body()
+                    test()
+
+                wp.capture_while(self._w["cond"], iteration, stream=self._wp_stream())
+
+            self._graphed((key, *graph_key), run)
+            return
+        reset()
+        first()
+        test()
+        while int(t["cond"].item()):  # the one host read per iteration when recording
+            body()
+            test()
+
+    # -- rows, bodies, emitters ------------------------------------------------------
+    def _set_rows(self, active: tuple[int, ...]) -> None:
+        """live, gid and the per-scene counts for these active rows (on change only)."""
+        if active == self._rows:
+            return
+        live = np.zeros(self.N, np.int32)
+        for b, n in enumerate(active):
+            live[self.starts[b]:self.starts[b] + n] = 1
+        t = self._t
+        t["live"].copy_(torch.from_numpy(live))
+        t["gid"].copy_(torch.from_numpy(np.where(live != 0, self._sid_np, self.B)
+                                        .astype(np.int32)))
+        t["counts"].copy_(torch.tensor(active, dtype=torch.float64))
+        self._rows = tuple(active)
+
+    def _name(self, b: int) -> str:
+        return f"scene {b} ({self.scenes[b].name})"
+
+    def _emit(self, times: torch.Tensor, active: tuple[int, ...], x_new: torch.Tensor,
+              v_new: torch.Tensor, accel_new: torch.Tensor, alpha_new: torch.Tensor
+              ) -> tuple[int, ...]:
+        """Append the particles each emitter scene releases during this step (the host
+        schedules them, reading the time once per step); returns the new active rows."""
+        active = list(active)
+        tv = times.detach().cpu().numpy()
+        for b in self.emitter_scenes:
+            where = f"{self._name(b)}: " if self.B > 1 else ""
+            try:
+                active[b] = emit_rows(self.scenes[b], float(tv[b]), self.starts[b], active[b],
+                                      x_new, v_new, accel_new, alpha_new, where=where)
+            except SimulationError as err:
+                err.scenes = [b]
+                raise
+        return tuple(active)
+
+    def _place_bodies(self, times: torch.Tensor) -> None:
+        """The moving bodies' particles at the scenes' ``times`` [B] into xb, vb."""
+        D, xb, vb = self.D, self._t["xb"], self._t["vb"]
+        for b in self.body_scenes:
+            sc = self.scenes[b]
+            r0 = self.bstarts[b] + sc.boundary.count
+            for body in sc.bodies:
+                bx, bv = body.evaluate(times[b], self.dtype)
+                xb[r0:r0 + body.count, :D] = bx[:, :D]
+                vb[r0:r0 + body.count, :D] = bv[:, :D]
+                r0 += body.count
+
+    def _bodies(self, times: torch.Tensor) -> None:
+        """:meth:`_place_bodies`; on CUDA with graphs on, replayed as one captured CUDA
+        graph of its torch ops (a few dozen small kernels per body otherwise launched
+        from Python every step; the replay runs the same kernels, so the same floats)."""
+        if self.device.type != "cuda" or not USE_GRAPHS or not self._body_capture_ok:
+            self._place_bodies(times)
+            return
+        if self._body_graph is None and self._steps > 0:
+            try:
+                self._body_graph = self._capture_bodies(times)
+            except Exception as exc:  # noqa: BLE001 - fall back to eager placement
+                self._body_capture_ok = False
+                warnings.warn(f"torchmix: cannot capture the body motions as a CUDA graph "
+                              f"({type(exc).__name__}: {exc}); evaluating them eagerly",
+                              RuntimeWarning, stacklevel=3)
+        if self._body_graph is None:
+            self._place_bodies(times)
+            return
+        self._t["t_body"].copy_(times)
+        self._body_graph.replay()
+
+    def _capture_bodies(self, times: torch.Tensor):
+        from . import bodies
+
+        self._t["t_body"] = times.detach().clone()
+        cur = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(cur)
+        with torch.cuda.stream(side):  # warm-up: constants cached, libraries initialised
+            self._place_bodies(self._t["t_body"])
+        cur.wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            self._place_bodies(self._t["t_body"])
+        # the graph reads the motions' cached constant tensors: keep them alive
+        self._body_refs = list(bodies._CONSTS.values())
+        return graph
+
+    # -- health ------------------------------------------------------------------------
+    def _check(self) -> np.ndarray:
+        """The step's one host read: health and the solves' stats [2, 3, B]. Raises
+        SimulationError naming the scenes (``scenes``) whose step failed."""
+        t, HS = self._t, k_nbr.HEALTH_SIZE
+        hv = t["health"].cpu().numpy().reshape(self.B, HS)
+        st = t["stats"].cpu().numpy()
+        bad_solve = st[:, 2].any(0)
+        if not hv.any() and not bad_solve.any():
+            return st
+        msgs, bad = [], []
+        for b in range(self.B):
+            row, sc = hv[b], self.scenes[b]
+            m = []
+            if row[k_nbr.HEALTH_NONFINITE]:
+                m.append(f"{row[k_nbr.HEALTH_NONFINITE]} particles have non-finite positions: "
+                         "the simulation blew up; reduce Scene.dt or raise Scene.viscosity")
+            elif row[k_nbr.HEALTH_OUTSIDE]:
+                m.append(f"{row[k_nbr.HEALTH_OUTSIDE]} particles left the domain {sc.domain}; "
+                         "close the container, enlarge Scene.domain or reduce Scene.dt")
+            if row[k_nbr.HEALTH_FLUID_OVERFLOW] or row[k_nbr.HEALTH_BOUNDARY_OVERFLOW]:
+                which = ("max_neighbors" if row[k_nbr.HEALTH_FLUID_OVERFLOW]
+                         else "max_boundary_neighbors")
+                over = row[k_nbr.HEALTH_FLUID_OVERFLOW] + row[k_nbr.HEALTH_BOUNDARY_OVERFLOW]
+                m.append(f"neighbour lists overflowed for {over} particles; raise "
+                         f"Scene.{which} (now {getattr(sc, which)})")
+            if not m and bad_solve[b]:
+                m.append("the pressure solve produced non-finite values; reduce Scene.dt")
+            if not m and row[k_nbr.HEALTH_OUT_NONFINITE]:
+                m.append(f"this step made {row[k_nbr.HEALTH_OUT_NONFINITE]} positions "
+                         "non-finite: the simulation blew up; reduce Scene.dt")
+            elif not m and row[k_nbr.HEALTH_OUT_OUTSIDE]:
+                m.append(f"this step moved {row[k_nbr.HEALTH_OUT_OUTSIDE]} particles out of "
+                         f"the domain {sc.domain} (too fast for the container, or escaping "
+                         "it); reduce Scene.dt, close the container or enlarge Scene.domain")
+            if m:
+                bad.append(b)
+                msgs.append("; ".join(m) if self.B == 1 else f"{self._name(b)}: {'; '.join(m)}")
+        err = SimulationError("; ".join(msgs))
+        err.scenes = bad
+        raise err
+
+    # -- the step ----------------------------------------------------------------------
+    def _pad(self, c: _Step, name: str, src: torch.Tensor) -> torch.Tensor:
+        """``src`` [N, D] as [N, 3] (z = 0 in 2D): the buffer ``name``, or a new tensor."""
+        if c.grad:
+            if self.D == 3:
+                return src.contiguous()
+            return torch.nn.functional.pad(src, (0, 3 - self.D))
+        buf = self._t[name]
+        buf[:, : self.D] = src
+        return buf
+
+    def _export(self, c: _Step, t: torch.Tensor) -> torch.Tensor:
+        """[N, 3] -> the [N, D] tensor of the returned frame (never an engine buffer)."""
+        if c.grad:
+            return t[:, : self.D].contiguous()
+        return t[:, : self.D].clone()
+
+    def recording(self, frame: Frame, params: Params | None) -> bool:
+        """Whether a step of ``frame`` records for autograd."""
+        p = () if params is None else params.tensors()
+        return torch.is_grad_enabled() and any(
+            u is not None and u.requires_grad for u in (*frame.tensors(), *p))
+
+    def step(self, frame: Frame, params: Params | None = None, *,
+             pressure_gradient: str = "unrolled", iterations: dict | None = None) -> Frame:
+        """One time step of every scene; returns a new Frame (the input is not modified).
+
+        Records for autograd when grad mode is on and a frame tensor or parameter
+        requires grad. ``pressure_gradient``: ``"unrolled"`` keeps every pressure
+        iteration for backward, ``"recompute"`` keeps none and re-runs the solve (same
+        iteration counts) during backward. ``iterations``: the per-scene iteration
+        counts of each solve, filled in (or replayed where present).
+        """
+        grad = self.recording(frame, params)
+        self._set_rows(tuple(frame.active))
+        c = _Step(self, grad, pressure_gradient, iterations)
+        tabs = (self._tables0 if params is None or params is self.params0
+                else self._param_tables(params))
+        scope = contextlib.nullcontext() if grad else torch.no_grad()
+        t, D, h, sigma, V0, dt = self._t, self.D, self.h, self.sigma, self.V0, self.dt
+        with scope, self._stream_scope():
+            x = self._pad(c, "x", frame.x)
+            v = self._pad(c, "v", frame.v)
+            accel = self._pad(c, "accel", frame.accel)
+            if grad:
+                alpha = frame.alpha.contiguous()
+            else:
+                alpha = t["alpha"]
+                alpha.copy_(frame.alpha)
+            t["health"].zero_()
+            t["guard"].zero_()
+            xb, vb = t["xb"], t["vb"]
+            if self.body_scenes:  # moving boundaries: place them at time t, rebuild the grid
+                with torch.no_grad():
+                    self._bodies(frame.t)
+                    t["xbf"].copy_(xb)
+                self.bgrid.build(self._w["xbf"], float(h), groups=self._w["bsid"])
+                if grad:  # saved by this step's ops; the next step must not overwrite them
+                    xb, vb = xb.clone(), vb.clone()
+            # 1. neighbours (grouped by scene; indices carry no gradient)
+            nbr, count, bnbr, bcount = self._neighbors(c, x, xb)
+            geo = [x, nbr, count, xb, bnbr, bcount, t["vol_b"]]
+            # 2. mixture properties, density, the walls' term, DFSPH factor
+            rho0, gamma = c.op(self.kd.mixture_props,
+                               [alpha, tabs["rho_k"], t["sid"], t["use_gamma"]],
+                               [c.new("rho0"), c.new("gamma")])
+            rho_hat, _ = c.op(self.kd.density, geo + [
+                V0, h, sigma, t["sid"], c.live, t["lo"], t["hi"],
+            ], [c.new("rho_hat"), t["health"]])
+            (wall,) = c.op(self.kp.wall_term, geo + [rho0, h, sigma], [c.new("wall")])
+            g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
+                     vol_b=t["vol_b"], geo=geo, rho0=rho0, gamma=gamma, rho_hat=rho_hat,
+                     wall=wall, factor=t["factor"], tabs=tabs, alpha=alpha, accel=accel)
+            if self.pressure.needs_factor:
+                (g["factor"],) = c.op(self.kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
+                                      [c.new("factor")])
+            # 3. divergence solve
+            v_div = self.pressure.divergence(c, g, v)
+            # 4. non-pressure accelerations -> predicted velocity
+            tau = self.mixture.stress(c, g)
+            (v_star,) = c.op(self.kf.nonpressure, [
+                x, v_div, accel, nbr, count, xb, vb, bnbr, bcount, t["vol_b"], rho_hat,
+                rho0, gamma, tau, t["sid"], tabs["gravity"], tabs["nu"], t["mix"], V0, h,
+                sigma, dt,
+            ], [c.new("v_star")])
+            # 5. pressure
+            warm = frame.kappa if self.warm else None
+            v_new, kappa_out = self.pressure.density(c, g, v_star, warm)
+            # 6. advect
+            x_new, accel_new = c.op(self.kf.advect, [x, v, v_new, dt],
+                                    [c.new("x_new"), c.new("accel_new")])
+            # 7. phase step
+            alpha_new = self.mixture.exchange(c, g, accel_new)
+            # 8. the output's health and the solves' stats: the step's one host read
+            c.op(self.kd.check_positions, [x_new, t["sid"], c.live, t["lo"], t["hi"]],
+                 [t["health"]])
+            st = self._check()
+            for key, row in (("divergence", 0), ("density", 1)):
+                c.iterations.setdefault(key, st[row, 0].astype(np.int64).tolist())
+            if self._rows != self.counts:  # rows not yet emitted pass through
+                if grad:
+                    keep = c.live.bool()[:, None]
+                    x_new = torch.where(keep, x_new, x)
+                    v_new = torch.where(keep, v_new, v)
+                    accel_new = torch.where(keep, accel_new, accel)
+                    alpha_new = torch.where(keep, alpha_new, alpha)
+                    if kappa_out is not None:
+                        kappa_out = torch.where(keep[:, 0], kappa_out,
+                                                torch.zeros_like(kappa_out))
+                else:
+                    self.c_pass(x, v, accel, alpha, x_new, v_new, accel_new, alpha_new,
+                                kappa_out)
+            active = tuple(frame.active)
+            if self.emitter_scenes:
+                active = self._emit(frame.t, active, x_new, v_new, accel_new, alpha_new)
+            self._steps += 1
+            info = [self._info(st, b) for b in range(self.B)]
+            if not grad:
+                alpha_new = alpha_new.clone()
+                kappa_out = None if kappa_out is None else kappa_out.clone()
+            return Frame(x=self._export(c, x_new), v=self._export(c, v_new), alpha=alpha_new,
+                         accel=self._export(c, accel_new), kappa=kappa_out, t=frame.t + dt,
+                         active=active, info=info)
+
+    def c_pass(self, x, v, accel, alpha, x_new, v_new, accel_new, alpha_new, kappa_out) -> None:
+        """Fast path: rows not yet emitted leave the step as they came (in place)."""
+        ksum = self._t["kappa_sum"] if kappa_out is None else kappa_out
+        ops.launch(self.ks.pass_inactive, self.N, [
+            self._t["live"], x, v, accel, alpha, int(kappa_out is not None),
+        ], [x_new, v_new, accel_new, alpha_new, ksum], stream=self._wp_stream(),
+            device=self.wp_device)
+
+    def _info(self, st: np.ndarray, b: int) -> dict:
+        sc = self.scenes[b]
+        it_den, err_den = int(st[1, 0, b]), float(st[1, 1, b])
+        it_div, err_div = int(st[0, 0, b]), float(st[0, 1, b])
+        converged = self.pressure.converged(sc, it_div, err_div, it_den, err_den)
+        return {"density_iterations": it_den, "divergence_iterations": it_div,
+                "density_error": err_den, "divergence_error": err_div,
+                "converged": converged}
+
+    def _neighbors(self, c: _Step, x: torch.Tensor, xb: torch.Tensor) -> tuple:
+        """Fluid and boundary neighbour lists of ``x`` (no gradient: indices)."""
+        t, w, h = self._t, self._w, self.h
+        if c.grad:  # saved by the ops of this step; the next step must not overwrite them
+            nbr, count = torch.empty_like(t["nbr"]), torch.zeros_like(t["count"])
+            bnbr, bcount = torch.empty_like(t["bnbr"]), torch.zeros_like(t["bcount"])
+        else:
+            nbr, count, bnbr, bcount = t["nbr"], t["count"], t["bnbr"], t["bcount"]
+        with torch.no_grad():
+            c.op(self.kn.to_vec3f, [x], [t["xf"]])
+            self.grid.build(w["xf"], float(h), groups=w["gid"])
+            c.op(self.kn.neighbor_list, [
+                self.grid.id, x, x, t["sid"], c.live, h, 1, k_nbr.HEALTH_FLUID_OVERFLOW,
+            ], [nbr, count, t["health"]])
+            if self.bgrid is not None:
+                c.op(self.kn.neighbor_list, [
+                    self.bgrid.id, x, xb, t["sid"], c.live, h, 0,
+                    k_nbr.HEALTH_BOUNDARY_OVERFLOW,
+                ], [bnbr, bcount, t["health"]])
+            else:
+                bcount.zero_()
+        return nbr, count, bnbr, bcount
+
+    def guard_count(self) -> int:
+        """Pairs whose separation flux was switched off in the last step (diagnostic)."""
+        return int(self._t["guard"].item())
+
+
+def emit_rows(scene: Scene, t0: float, start: int, n: int, x_new: torch.Tensor,
+              v_new: torch.Tensor, accel_new: torch.Tensor, alpha_new: torch.Tensor,
+              where: str = "") -> int:
+    """Write the particles ``scene``'s emitters release in [t0, t0 + dt) s into the rows
+    after its ``n`` active ones (``start`` + n onwards of the step's outputs: x, v [m, m/s]
+    in the first D columns, accel 0, alpha the emitted fractions, 0 beyond the scene's K
+    phases); returns the new active count. SimulationError (prefixed by ``where``) if
+    the scene's capacity is exceeded."""
+    D, K = scene.dim, scene.phase_count
+    dtype, device = x_new.dtype, x_new.device
+    for em in scene.emitters:
+        x, v = em.emit(t0, t0 + scene.dt, scene.spacing)
+        m = len(x)
+        if not m:
+            continue
+        if n + m > scene.capacity:
+            raise SimulationError(
+                f"{where}emitters need {n + m} particles but the scene's capacity is "
+                f"{scene.capacity}; build the Scene with a larger capacity=")
+        r = slice(start + n, start + n + m)
+        x_new[r, :D] = torch.as_tensor(x, dtype=dtype, device=device)
+        v_new[r, :D] = torch.as_tensor(v, dtype=dtype, device=device)
+        accel_new[r] = 0.0
+        alpha_new[r] = 0.0
+        alpha_new[r, :K] = torch.as_tensor(em.alpha, dtype=dtype, device=device)
+        n += m
+    return n
+
+
+def engine_for(scenes: Sequence[Scene], cache: dict, device: torch.device,
+               dtype: torch.dtype) -> Engine:
+    """The engine of ``scenes`` on ``device`` / ``dtype``, built once into ``cache`` (a
+    Scene's or BatchedScene's own cache)."""
+    key = ("engine", str(device), dtype)
+    engine = cache.get(key)
+    if engine is None:
+        engine = cache[key] = Engine(scenes, device, dtype)
+    return engine
+
+
+def checkpointed_step(engine: Engine, frame: Frame, params: Params,
+                      pressure_gradient: str) -> Frame:
+    """One step under ``torch.utils.checkpoint``: only its inputs are kept for backward,
+    which re-runs it with the same pressure iteration counts."""
+    iterations: dict = {}
+    box: dict = {}
+
+    def run(x, v, alpha, accel, kappa, *ptensors):
+        f = Frame(x, v, alpha, accel, kappa, frame.t, frame.active)
+        out = engine.step(f, Params(*ptensors), pressure_gradient=pressure_gradient,
+                          iterations=iterations)
+        box.setdefault("out", out)
+        return out.x, out.v, out.alpha, out.accel, out.kappa
+
+    x, v, alpha, accel, kappa = torch.utils.checkpoint.checkpoint(
+        run, *frame.tensors(), *params.tensors(), use_reentrant=False)
+    out = box["out"]
+    return Frame(x, v, alpha, accel, kappa, out.t, out.active, out.info)
+
+
+PRESSURE_GRADIENTS = ("unrolled", "recompute")
+"""How a pressure solve is differentiated (see :meth:`Engine.step`)."""
+
+
+def step_frame(engine: Engine, frame: Frame, params: Params | None, *,
+               checkpoint: bool = False, pressure_gradient: str = "unrolled") -> Frame:
+    """One step of a rollout: under a checkpoint (``checkpoint=True`` and recording:
+    only the step's input is kept for backward, which recomputes the step), else plain.
+    """
+    if pressure_gradient not in PRESSURE_GRADIENTS:
+        raise ValueError(f"pressure_gradient must be one of {PRESSURE_GRADIENTS}, "
+                         f"got {pressure_gradient!r}")
+    if params is None:
+        params = engine.params0
+    if checkpoint and engine.recording(frame, params):
+        return checkpointed_step(engine, frame, params, pressure_gradient)
+    return engine.step(frame, params, pressure_gradient=pressure_gradient)

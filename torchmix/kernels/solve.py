@@ -1,0 +1,111 @@
+"""The pressure solves' per-scene stopping rule, and rows that pass through a step.
+
+A batch of B >= 1 scenes iterates a pressure solve until every scene has met its own
+rule; a scene that has (``active`` 0) is frozen: its kernels leave its velocities and
+stiffness as they are. The rule runs on the device, so a whole solve is a device-side
+loop (``wp.capture_while`` on ``cond``) with no host round trip per iteration.
+"""
+
+from types import SimpleNamespace
+
+import warp as wp
+
+
+def build(s):
+    V = wp.types.vector(3, s)
+
+    @wp.kernel
+    def pass_inactive(
+        live: wp.array(dtype=wp.int32),
+        x: wp.array(dtype=V),
+        v: wp.array(dtype=V),
+        accel: wp.array(dtype=V),
+        alpha: wp.array2d(dtype=s),
+        warm: int,
+        x_out: wp.array(dtype=V),
+        v_out: wp.array(dtype=V),
+        accel_out: wp.array(dtype=V),
+        alpha_out: wp.array2d(dtype=s),
+        kappa_sum: wp.array(dtype=s),
+    ):
+        """Rows not yet emitted leave the step as they came (as the solver alone passes
+        its unused rows through); their warm-start stiffness is 0."""
+        i = wp.tid()
+        if live[i] != 0:
+            return
+        x_out[i] = x[i]
+        v_out[i] = v[i]
+        accel_out[i] = accel[i]
+        for k in range(alpha.shape[1]):
+            alpha_out[i, k] = alpha[i, k]
+        if warm != 0:
+            kappa_sum[i] = s(0.0)
+
+    return SimpleNamespace(pass_inactive=pass_inactive)
+
+
+# -- the per-scene stopping rule of the pressure solves, on the device ---------------
+# One thread walks the B scenes (B is at most a few hundred), so the decisions are
+# deterministic and a solve needs no host round trip per iteration: under a CUDA graph
+# the whole Jacobi loop is one wp.capture_while on ``cond``.
+
+
+@wp.kernel
+def solve_reset(
+    err_sum: wp.array(dtype=wp.float64),
+    it: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    stats: wp.array2d(dtype=wp.float64),
+):
+    """Start a solve: every scene active, iteration 0, sums and stats 0."""
+    b = wp.tid()
+    err_sum[b] = wp.float64(0.0)
+    active[b] = 1
+    stats[0, b] = wp.float64(0.0)
+    stats[1, b] = wp.float64(0.0)
+    stats[2, b] = wp.float64(0.0)
+    if b == 0:
+        it[0] = 0
+
+
+@wp.kernel
+def converge(
+    err_sum: wp.array(dtype=wp.float64),
+    counts: wp.array(dtype=wp.float64),
+    tol: wp.array(dtype=wp.float64),
+    min_it: wp.array(dtype=wp.int32),
+    max_it: wp.array(dtype=wp.int32),
+    it: wp.array(dtype=wp.int32),
+    active: wp.array(dtype=wp.int32),
+    stats: wp.array2d(dtype=wp.float64),
+    cond: wp.array(dtype=wp.int32),
+):
+    """After iteration ``it[0]``'s kappa: each live scene's mean error ``err_sum / count``;
+    a scene meeting its rule (``it >= min_it and err <= tol`` or ``it >= max_it``), or
+    whose error is not finite, stops: ``active = 0``, ``stats[0] = it``,
+    ``stats[1] = err``, ``stats[2] = 1`` if not finite. Clears the sums, counts the
+    iteration, and sets ``cond[0]`` to 1 while a scene is live (dim = 1)."""
+    k = it[0]
+    live = int(0)
+    for b in range(err_sum.shape[0]):
+        if active[b] != 0:
+            e = err_sum[b] / wp.max(counts[b], wp.float64(1.0))
+            finite = wp.isfinite(e)
+            if (not finite) or (k >= min_it[b] and e <= tol[b]) or k >= max_it[b]:
+                active[b] = 0
+                stats[0, b] = wp.float64(k)
+                stats[1, b] = e
+                if not finite:
+                    stats[2, b] = wp.float64(1.0)
+            else:
+                live = live + 1
+        err_sum[b] = wp.float64(0.0)
+    it[0] = k + 1
+    if live > 0:
+        cond[0] = 1
+    else:
+        cond[0] = 0
+
+
+F32 = build(wp.float32)
+F64 = build(wp.float64)

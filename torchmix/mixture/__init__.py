@@ -1,0 +1,54 @@
+"""Mixture models, one module each, registered by name (``Scene(mixture=...)``).
+
+A model is a class taking the :class:`torchmix.engine.Engine` it serves, with:
+
+* ``flags(scene) -> (use_gamma, use_mixture)``: whether the scene's rows use the
+  multiphase pressure factor gamma (else 1) and the model's stress / phase step (else
+  none: one phase, or a scene without a mixture model in the batch);
+* ``stress(c, g) -> tau`` [N, 3, 3]: the stress the non-pressure forces take the
+  divergence of (read only where ``use_mixture``);
+* ``exchange(c, g, accel_new) -> alpha_new`` [N, K]: the phase step.
+
+One engine runs one model for all its scenes (scenes with one phase, or with
+``mixture="none"``, have their flags 0). A new model is one module with
+``@register("name")`` imported below.
+"""
+
+from __future__ import annotations
+
+_REGISTRY: dict[str, type] = {}
+
+
+def register(name: str):
+    """Class decorator: make the model selectable as ``Scene(mixture=name)``."""
+    def deco(cls):
+        cls.name = name
+        _REGISTRY[name] = cls
+        return cls
+    return deco
+
+
+def get(name: str) -> type:
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"mixture={name!r} is not known; choose one of "
+                         f"{', '.join(sorted(_REGISTRY))}") from None
+
+
+def names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+class MixtureModel:
+    name = ""
+
+    def __init__(self, engine) -> None:
+        self.e = engine
+
+    def flags(self, scene) -> tuple[int, int]:
+        on = int(scene.phase_count > 1 and scene.mixture == self.name)
+        return on, on
+
+
+from . import dfmm, none, ren2014  # noqa: E402,F401  (registration)
