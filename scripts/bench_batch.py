@@ -16,6 +16,7 @@ import time
 import torch
 
 import torchmix as tm
+from torchmix import engine
 import torchmix.ops as ops
 from torchmix import batch as tb
 from torchmix import scenes
@@ -75,7 +76,7 @@ def main() -> None:
         return real(*a, **k)
 
     def batched(scs, states, graphs: bool) -> tuple[float, float, list]:
-        tb.USE_GRAPHS = graphs
+        engine.USE_GRAPHS = graphs
         batch = tb.BatchedScene.from_scenes(scs)
         bs = tb.rollout(batch.stack(states), 5)  # warm up / compile / capture
         sync()

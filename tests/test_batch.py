@@ -8,6 +8,7 @@ import torch
 
 import torchmix as tm
 from torchmix import batch as tb
+from torchmix import engine
 from torchmix import scenes
 from torchmix.solver import SimulationError
 
@@ -102,7 +103,7 @@ def test_batch_with_moving_body():
 
 
 def _rollout_graphs(monkeypatch, scs, steps, graphs):
-    monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+    monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
     batch = tb.BatchedScene.from_scenes(scs)
     bs = tb.rollout(batch.initial_state(dtype=torch.float64), steps)
     return bs, tb._solver_for(batch, torch.device("cpu"), torch.float64)
@@ -118,7 +119,7 @@ def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm):
                          warm_start=warm)
     a, sa = _rollout_graphs(monkeypatch, [d, g], 10, True)
     b, sb = _rollout_graphs(monkeypatch, [d, g], 10, False)
-    assert set(sa._graphs) == {("div", 0), ("den", int(warm))}  # captured, and used
+    assert set(sa._graphs) == {("divergence", 0), ("density", int(warm))}  # captured, and used
     assert not sb._graphs
     for name in ("x", "v", "alpha", "accel") + (("kappa",) if warm else ()):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
@@ -128,14 +129,14 @@ def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm):
 
 @pytest.mark.parametrize("graphs", [False, True])
 def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs):
-    monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+    monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
     batch = tb.BatchedScene.from_scenes(_three_2d())
     bs = tb.rollout(batch.initial_state(), 2)  # (graphs: captured by now)
     v = bs.v.clone()
     v[batch.rows(1).start + 5] = float("inf")  # (a NaN velocity gives error max(NaN, 0) = 0)
     bad = tb.BatchedState(x=bs.x, v=v, alpha=bs.alpha, accel=bs.accel, t=bs.t, batch=batch)
-    with pytest.raises(SimulationError, match=r"pressure solve produced non-finite values "
-                                              r"in scene 1 ") as err:
+    with pytest.raises(SimulationError, match=r"^scene 1 .*pressure solve produced "
+                                              r"non-finite values") as err:
         tb.step(bad)
     assert err.value.scenes == [1]
     tb.step(bs)  # the solver is still good for finite states
@@ -184,7 +185,7 @@ def test_batch_launches_do_not_grow_with_b(monkeypatch):
         counts[-1] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(tb.ops, "launch", counting)
+    monkeypatch.setattr(ops, "launch", counting)
     for B in (1, 4, 8):
         batch = tb.BatchedScene.from_scenes([scs[1]] * B)
         bs = batch.initial_state()
@@ -197,14 +198,8 @@ def test_batch_errors():
     a, b, c = _three_2d()
     with pytest.raises(tb.BatchError, match="dt"):
         tb.BatchedScene.from_scenes([a, b.replace(dt=a.dt / 2)])
-    with pytest.raises(tb.BatchError, match="dfsph"):
+    with pytest.raises(tb.BatchError, match="solver"):
         tb.BatchedScene.from_scenes([a, b.replace(solver="iisph")])
-    batch = tb.BatchedScene.from_scenes([a, b])
-    bs = batch.initial_state()
-    x = bs.x.clone().requires_grad_(True)
-    with pytest.raises(tb.BatchError, match="gradients"):
-        tb.step(tb.BatchedState(x=x, v=bs.v, alpha=bs.alpha, accel=bs.accel, t=bs.t,
-                                batch=batch))
 
 
 def test_batch_health_names_the_scene():

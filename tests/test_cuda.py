@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import torchmix as tm
+from torchmix import engine
 
 pytestmark = pytest.mark.cuda
 
@@ -103,7 +104,7 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
                            column=(0.3, 0.3), dt=gear.dt, Cm=0.002, warm_start=True)
 
     def run(graphs, scs):
-        monkeypatch.setattr(tb, "USE_GRAPHS", graphs)
+        monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
         batch = tb.BatchedScene.from_scenes(scs)
         bs = tb.rollout(batch.initial_state(device="cuda", dtype=torch.float64), 12)
         return bs, tb._solver_for(batch, torch.device("cuda", torch.cuda.current_device()),

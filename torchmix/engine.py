@@ -359,9 +359,9 @@ class Engine:
         self._t[name] = tensor
         if name in ("xf", "xbf"):  # the hash grids' float32 points
             view = wp.vec3
-        elif tensor.is_floating_point() and tensor.dim() == 2 and tensor.shape[1] == 3:
-            view = self.V
-        elif tensor.is_floating_point() and tensor.dim() == 3 and tensor.shape[1:] == (3, 3):
+        elif tensor.dtype == self.dtype and tensor.dim() == 2 and tensor.shape[1] == 3:
+            view = self.V  # positions, velocities, per-scene vectors
+        elif tensor.dtype == self.dtype and tensor.dim() == 3 and name == "tau":
             view = self.km.M
         else:
             view = wp.dtype_from_torch(tensor.dtype)
