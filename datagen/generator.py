@@ -270,8 +270,8 @@ def simulate_batch_into(samples: list[Sample], writers: list, frames: int,
     frame check) is dropped from the batch and the others go on from the same step;
     its entry of the returned list is the exception (its writer then holds a partial
     trajectory: discard it), the others' entries are their diagnostics. The samples
-    must be batchable (same dim, spacing, dt; DFSPH):
-    :class:`torchmix.batch.BatchError` otherwise.
+    must be batchable (:data:`torchmix.engine.BATCH_SHARED`: same dim, spacing, dt,
+    solver, ...; any pressure solver): :class:`torchmix.batch.BatchError` otherwise.
     """
     from torchmix import batch as tb
 

@@ -3,7 +3,10 @@ solver x mixture model, float32 and float64, warm start, an emitter, a moving ge
 ``torchmix.step`` computed them before the one-engine change (commit 317b745, run from
 a checkout of it). ``tests/test_engine.py`` asserts the engine reproduces them bitwise.
 
-    python tests/make_engine_reference.py [OUT]
+    python tests/make_engine_reference.py [OUT] [DEVICE]
+
+``scripts/compare-engine.py`` compares a reference made on a GPU by the old code with
+the current code on that GPU.
 """
 
 import sys
@@ -34,8 +37,8 @@ def cases():
     return out
 
 
-def run(scene, dtype):
-    s = scene.initial_state(dtype=dtype)
+def run(scene, dtype, device="cpu"):
+    s = scene.initial_state(dtype=dtype, device=device)
     info = []
     for _ in range(STEPS):
         s = tm.step(s)
@@ -45,7 +48,8 @@ def run(scene, dtype):
 
 
 def main():
-    out = {name: run(sc, dtype) for name, sc, dtype in cases()}
+    device = sys.argv[2] if len(sys.argv) > 2 else "cpu"
+    out = {name: run(sc, dtype, device) for name, sc, dtype in cases()}
     path = Path(sys.argv[1]) if len(sys.argv) > 1 else (
         Path(__file__).parent / "data" / "engine_reference.pt")
     torch.save(out, path)

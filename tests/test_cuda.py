@@ -146,3 +146,34 @@ def test_cuda_batch_with_emitters_matches_alone():
         for name in ("x", "v", "alpha"):
             d_ = (getattr(s, name) - getattr(o, name)).abs().max().item()
             assert d_ <= 1e-9, f"scene {b} {name} differs by {d_}"
+
+
+@requires_cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("mixture_name", ["dfmm", "ren2014", "none"])
+@pytest.mark.parametrize("solver", ["dfsph", "iisph", "wcsph"])
+def test_cuda_every_solver_and_mixture_batched_equals_alone(solver, mixture_name, dtype):
+    """The engine on CUDA: a scene in a batch of three different scenes is bitwise the
+    scene alone, for every pressure solver x mixture model (graph solves on)."""
+    from test_engine import _three
+
+    from torchmix import batch as tb
+
+    scs = _three(solver, mixture_name)
+    bs = tb.BatchedScene.from_scenes(scs).initial_state(device="cuda", dtype=dtype)
+    alone = [sc.initial_state(device="cuda", dtype=dtype) for sc in scs]
+    for _ in range(8):
+        bs = tb.step(bs)
+        alone = [tm.step(s) for s in alone]
+    for b, (s, o) in enumerate(zip(alone, bs.split(), strict=True)):
+        assert o.info == s.info, f"scene {b}"
+        for name in ("x", "v", "alpha", "accel"):
+            assert torch.equal(getattr(s, name), getattr(o, name)), f"scene {b} {name}"
+
+
+@requires_cuda
+@pytest.mark.parametrize("steps,kw", [(1, {}), (2, {"checkpoint": True})])
+def test_cuda_batched_gradcheck(steps, kw):
+    from test_engine import test_batched_gradcheck
+
+    test_batched_gradcheck(steps, kw, device="cuda")

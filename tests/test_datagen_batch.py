@@ -326,3 +326,23 @@ def test_groups_of_the_full_recipe():
 
     got = groups([generator.Task("train", i) for i in range(1000)], 32, 4)
     assert len(got) == 32 and {len(g) for g in got} == {31, 32}
+
+
+def test_every_solver_batches_in_the_generator():
+    """The generator groups the draws of every pressure solver (IISPH and WCSPH ones
+    too, since the one engine batches them): one group per solver, none alone."""
+    from types import SimpleNamespace
+
+    from torchmix import scenes
+
+    def draw(solver, i):
+        return SimpleNamespace(scene=scenes.dam_break(
+            2, densities=(1000.0, 1000.0 + 100 * i), spacing=0.05, solver=solver,
+            dt=4e-4))
+
+    samples = [draw(solver, i) for i in range(3) for solver in ("dfsph", "iisph", "wcsph")]
+    groups, alone = generator._batch_groups(samples)
+    assert alone == []
+    assert sorted(sorted({samples[j].scene.solver for j in g}) for g in groups) == \
+        [["dfsph"], ["iisph"], ["wcsph"]]
+    assert sorted(len(g) for g in groups) == [3, 3, 3]

@@ -87,7 +87,7 @@ def test_strategies_are_registered_by_name():
 F64 = torch.float64
 
 
-def _tiny_batch(solver="dfsph"):
+def _tiny_batch(solver="dfsph", device="cpu"):
     opts = dict(Cm=0.02, Dm=0.002, solver=solver, tol_density=0.0, tol_divergence=0.0,
                 min_iterations=1, max_iterations=3, spacing=0.08)
     a = scenes.dam_break(2, densities=(1000.0, 1300.0), **opts)
@@ -95,11 +95,15 @@ def _tiny_batch(solver="dfsph"):
                          column=(0.5, 0.4), dt=a.dt, **opts)
     batch = tb.BatchedScene.from_scenes([a, b])
     with torch.no_grad():
-        bs = tb.rollout(batch.initial_state(dtype=F64), 2)
+        bs = tb.rollout(batch.initial_state(dtype=F64, device=device), 2)
     g = torch.Generator().manual_seed(0)
-    a_ = 0.2 + 0.6 * torch.rand(bs.x.shape[0], generator=g, dtype=F64)
-    x = bs.x + 0.05 * 0.08 * torch.randn(bs.x.shape, generator=g, dtype=F64)
-    v = bs.v + 0.05 * torch.randn(bs.v.shape, generator=g, dtype=F64)
+
+    def on(t):
+        return t.to(device)
+
+    a_ = on(0.2 + 0.6 * torch.rand(bs.x.shape[0], generator=g, dtype=F64))
+    x = bs.x + on(0.05 * 0.08 * torch.randn(bs.x.shape, generator=g, dtype=F64))
+    v = bs.v + on(0.05 * torch.randn(bs.v.shape, generator=g, dtype=F64))
     return batch, tb.BatchedState(x=x, v=v, alpha=torch.stack([a_, 1 - a_], 1),
                                   accel=bs.accel, t=bs.t, batch=batch)
 
@@ -108,7 +112,7 @@ def _batched_fn(batch, bs, steps, **kw):
     def f(v_shift, dens, Cm, visc):
         p = tb.Simulator(batch).params(bs)
         p = engine.Params(dens, Cm, p.Dm.detach(), visc, p.gravity.detach())
-        v = bs.v + v_shift.repeat_interleave(torch.tensor(batch.counts), 0)
+        v = bs.v + v_shift.repeat_interleave(torch.tensor(batch.counts, device=bs.device), 0)
         st = tb.BatchedState(x=bs.x, v=v, alpha=bs.alpha, accel=bs.accel, t=bs.t,
                              batch=batch)
         out = tb.rollout(st, steps, params=p, **kw)
@@ -119,17 +123,20 @@ def _batched_fn(batch, bs, steps, **kw):
 @pytest.mark.parametrize("steps,kw", [(1, {}), (2, {"checkpoint": True}),
                                       (2, {"checkpoint": True,
                                            "pressure_gradient": "recompute"})])
-def test_batched_gradcheck(steps, kw):
+def test_batched_gradcheck(steps, kw, device="cpu"):
     """Per-scene state (a velocity shift per scene) and per-scene parameters (densities,
     Cm, viscosity) through batched steps, unrolled and checkpointed, in float64."""
-    batch, bs = _tiny_batch()
+    batch, bs = _tiny_batch(device=device)
     sim = tb.Simulator(batch)
     inputs = [torch.tensor([[0.01, -0.02], [0.03, 0.01]], dtype=F64),
               sim.densities.detach().clone(), sim.Cm.detach().clone(),
               sim.viscosity.detach().clone()]
+    inputs = [t.to(device) for t in inputs]
     inputs = [t.requires_grad_(True) for t in inputs]
+    # nondet_tol: on CUDA the adjoints add pair gradients with atomics of varying order
     assert torch.autograd.gradcheck(_batched_fn(batch, bs, steps, **kw), inputs, eps=1e-6,
-                                    atol=1e-6, rtol=1e-4, fast_mode=True)
+                                    atol=1e-6, rtol=1e-4, fast_mode=True,
+                                    nondet_tol=1e-10 if device != "cpu" else 0.0)
 
 
 def test_batched_gradients_equal_the_scenes_alone():

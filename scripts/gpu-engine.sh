@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# Before/after figures of the one-engine change on one GPU, in one call:
+#
+#   scripts/gpu-engine.sh [SECTION ...]   (default: all, in this order)
+#
+# Sections: tests (pytest -m cuda), compare (tests/make_engine_reference.py's cases run by
+# the code before the engine and by this code on the GPU: bitwise?), bench
+# (python -m torchmix.bench: 2D 10k, 3D 100k, --paper), batch (scripts/bench_batch.py on
+# mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories), envs
+# (scripts/bench_envs.py, if present). Every timed section runs the old code and this code
+# back to back on the same GPU.
+# Environment: OUT (default out/gpu-engine), OLD (a tree of the code before the engine,
+# default .gpu/old: `git archive 317b745 torchmix datagen models scripts tests datasets`),
+# DEVICE (default cuda:0), PYTHON (default python3), GEN_N (default 96), BUDGET (seconds,
+# default 570). Run from the project root with warp on PYTHONPATH (with-warp.sh).
+set -u
+OUT=${OUT:-out/gpu-engine}
+OLD=${OLD:-.gpu/old}
+DEVICE=${DEVICE:-cuda:0}
+PY=${PYTHON:-python3}
+BUDGET=${BUDGET:-570}
+ROOT=$PWD
+SITE=${PYTHONPATH%%:*}  # warp's folder (with-warp.sh puts it first)
+export PYTHONUNBUFFERED=1 TQDM_MININTERVAL=30
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+T0=$(date +%s)
+left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
+step() {
+  local m=$1; shift
+  local l; l=$(left)
+  local t=$(( m < l ? m : l ))
+  if [ "$t" -le 5 ]; then echo "### SKIP (no time left): $*"; return 0; fi
+  echo "### $(date +%T) [+$(( $(date +%s) - T0 ))s, limit ${t}s] $*"
+  timeout -s INT -k 10 "$t" "$@"
+  echo "### rc=$? after +$(( $(date +%s) - T0 ))s"
+}
+# in CODE (old|new): run a command from that tree with it first on the path
+in_code() {
+  local code=$1; shift
+  if [ "$code" = old ]; then (cd "$OLD" && PYTHONPATH="$SITE:$PWD" "$@")
+  else (cd "$ROOT" && PYTHONPATH="$SITE:$ROOT" "$@"); fi
+}
+
+sec_tests() { step 240 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rf -x; }
+
+sec_compare() {
+  step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$OUT/old-cuda.pt" cuda
+  step 90 in_code new $PY scripts/compare-engine.py "$OUT/old-cuda.pt" cuda
+}
+
+sec_bench() {
+  local code
+  for code in old new; do
+    echo "## $code: 2D 10k, 3D 100k"
+    step 90 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
+      --warmup 30 --steps 100
+  done
+  for code in old new; do
+    echo "## $code: --paper"
+    step 150 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
+      --warmup 10 --steps 30
+  done
+}
+
+sec_batch() {
+  local code
+  for code in old new; do
+    echo "## $code"
+    step 120 in_code $code $PY scripts/bench_batch.py --device "$DEVICE" --recipe mix2d --steps 30 \
+      --sizes 1 16 64
+  done
+}
+
+sec_gen() {
+  local code
+  for code in old new; do
+    echo "## $code"
+    rm -rf "$OUT/gen-$code"
+    step 240 in_code $code $PY -m datagen mix2d --out "$OUT/gen-$code" --device "$DEVICE" --no-previews \
+      --set splits.train=${GEN_N:-96} --set splits.valid=4 --set splits.test=4 -q
+    du -sh "$OUT/gen-$code" 2>/dev/null | tail -1
+    rm -rf "$OUT/gen-$code"
+  done
+}
+
+sec_envs() {
+  [ -f scripts/bench_envs.py ] || { echo "no scripts/bench_envs.py"; return 0; }
+  step 120 in_code new $PY scripts/bench_envs.py --device "$DEVICE" --envs 1 16 64 256
+}
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+$PY -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
+for s in ${@:-tests compare bench batch gen envs}; do
+  echo "######## $s"
+  "sec_$s" 2>&1 | tee "$OUT/$s.log"
+done
