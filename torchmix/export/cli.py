@@ -1,4 +1,5 @@
-"""``torchmix export lerobot DATASET_OR_RECIPE --repo-id NAME --root DIR``.
+"""``torchmix export lerobot DATASET_OR_RECIPE --repo-id NAME --root DIR`` and
+``torchmix export lagrangebench DATASET_OR_RECIPE --out DIR``.
 
 Also ``python -m torchmix.export lerobot ...``. Run ``--help`` for the options.
 """
@@ -25,6 +26,18 @@ uploaded unless --push is given; without it the export runs offline
 (lerobot[dataset] >=0.6.1,<0.7, Python >= 3.12). Read the result with
   from lerobot.datasets.lerobot_dataset import LeRobotDataset
   ds = LeRobotDataset("me/stir2d", root="out/lerobot/stir2d", video_backend="pyav")
+"""
+
+
+LB_EPILOG = """\
+examples:
+  torchmix export lagrangebench data/quickstart --out out/lb/quickstart
+  torchmix export lagrangebench quickstart --out out/lb/qs --data data/qs --set splits.train=4
+
+The result trains with LagrangeBench 0.2.0's own main.py and default configuration
+(dataset.src=out/lb/quickstart); see docs/lagrangebench.md for what its models see.
+scripts/check-lagrangebench.sh installs LagrangeBench and checks that end to end.
+Needs only h5py and numpy (no JAX).
 """
 
 
@@ -93,6 +106,30 @@ def build_parser() -> argparse.ArgumentParser:
     lr.add_argument("--device", default="cpu",
                     help="for a recipe: device for generation (default cpu)")
     lr.add_argument("-q", "--quiet", action="store_true", help="no per-episode progress")
+    lb = sub.add_parser(
+        "lagrangebench", help="a LagrangeBench 0.2.0 dataset (constant N, typed phases)",
+        description="Export a torchmix dataset as a LagrangeBench dataset: self-contained "
+                    "train/valid/test.h5 (position, particle_type, volume_fraction), one "
+                    "particle count (pad rows typed -1 that link to nothing), a frame "
+                    "starting at 0 with bounds at the container walls, phases as "
+                    "particle types, force.py for gravity, metadata.json with "
+                    "LagrangeBench's statistics.",
+        epilog=LB_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    lb.add_argument("dataset", metavar="DATASET_OR_RECIPE",
+                    help="torchmix dataset folder, or a recipe (.toml or a name in datasets/)")
+    lb.add_argument("--out", required=True, type=Path,
+                    help="output folder (must be empty or absent)")
+    lb.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier LagrangeBench export in --out")
+    lb.add_argument("--data", type=Path, default=None,
+                    help="for a recipe: where to generate it (default data/<recipe stem>)")
+    lb.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE",
+                    help="for a recipe: override a value, as in `torchmix generate --set`")
+    lb.add_argument("--device", default="cpu",
+                    help="for a recipe: device for generation (default cpu)")
+    lb.add_argument("-q", "--quiet", action="store_true", help="no per-trajectory progress")
     return p
 
 
@@ -112,9 +149,55 @@ def _generate(recipe: str, out: Path, overrides: list[str], device: str, quiet: 
     return int(eps[0].load()(argv) or 0)
 
 
+def _source(args) -> tuple[Path | None, int]:
+    """The dataset folder to export (generating a recipe first), or (None, exit code)."""
+    src = Path(args.dataset)
+    if not (src.is_dir() and (src / "metadata.json").exists()):
+        if src.is_dir():
+            print(f"torchmix export: {src} has no metadata.json (not a finished torchmix "
+                  "dataset; re-run `torchmix generate` to finish it)", file=sys.stderr)
+            return None, 2
+        out = args.data if args.data is not None else Path("data") / Path(args.dataset).stem
+        rc = _generate(args.dataset, out, args.overrides, args.device, args.quiet)
+        if rc:
+            return None, rc
+        src = out
+    return src, 0
+
+
+def _main_lagrangebench(args) -> int:
+    from .lagrangebench import ExportError, export_lagrangebench
+
+    src, rc = _source(args)
+    if src is None:
+        return rc
+
+    def progress(split: str, key: str, i: int, n: int) -> None:
+        if not args.quiet:
+            print(f"trajectory {i}/{n}: {split}/{key}", flush=True)
+
+    try:
+        meta = export_lagrangebench(src, args.out, overwrite=args.overwrite,
+                                    progress=progress)
+    except ExportError as e:
+        print(f"torchmix export: {e}", file=sys.stderr)
+        return 2
+    rows = [e for v in meta["torchmix_export"]["trajectories"].values() for e in v]
+    padded = sum(1 for e in rows if e["pad_rows"])
+    n = meta["num_particles_max"]
+    how = (f"{padded} of {len(rows)} trajectories padded to N = {n} (pad rows typed -1)"
+           if padded else f"every trajectory already has N = {n} rows (no padding)")
+    print(f"wrote LagrangeBench dataset to {args.out}: {how}; bounds {meta['bounds']}; "
+          f"types {meta['particle_types']}"
+          + ("; force.py (gravity)" if meta["force_py"] else ""))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``torchmix export``; returns the exit code."""
     args = build_parser().parse_args(argv)
+    if args.format == "lagrangebench":
+        return _main_lagrangebench(args)
     if not args.push:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from .lerobot import ExportError, export_lerobot, require_lerobot
@@ -124,17 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     except ExportError as e:
         print(f"torchmix export: {e}", file=sys.stderr)
         return 2
-    src = Path(args.dataset)
-    if not (src.is_dir() and (src / "metadata.json").exists()):
-        if src.is_dir():
-            print(f"torchmix export: {src} has no metadata.json (not a finished torchmix "
-                  "dataset; re-run `torchmix generate` to finish it)", file=sys.stderr)
-            return 2
-        out = args.data if args.data is not None else Path("data") / Path(args.dataset).stem
-        rc = _generate(args.dataset, out, args.overrides, args.device, args.quiet)
-        if rc:
-            return rc
-        src = out
+    src, rc = _source(args)
+    if src is None:
+        return rc
 
     def progress(i: int, n: int, ep) -> None:
         if not args.quiet:
