@@ -295,8 +295,10 @@ def export_lagrangebench(
                 f.attrs["source"] = str(src)
                 f.attrs["split"] = s
                 for i, key in enumerate(keys[s]):
-                    entry = _write_one(f, tfmt.trajectory_key(i), tio.read_trajectory(
-                        src, s, key), lows[(s, key)], n_max, K, box, radius, stats_in)
+                    tr = tio.read_trajectory(src, s, key)
+                    tr["key"] = key
+                    entry = _write_one(f, tfmt.trajectory_key(i), tr, lows[(s, key)], n_max,
+                                       K, box, radius, stats_in)
                     index[s].append({"key": tfmt.trajectory_key(i), "source_key": key,
                                      **entry})
                     done += 1
@@ -347,6 +349,7 @@ def _write_one(f: h5py.File, name: str, tr: dict, lo: np.ndarray, n_max: int, K:
             continue  # torchmix's per-trajectory moments are of the unshifted data
         g.attrs[k] = json.dumps(tfmt._jsonable(v)) if isinstance(v, (dict, list)) and \
             k not in ("densities", "gravity", "park_position") else v
+    g.attrs["source_key"] = tr["key"]
     g.attrs["frame_shift"] = -lo
     g.attrs["real_rows"] = n
     g.attrs["pad_rows"] = n_max - n
