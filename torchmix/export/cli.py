@@ -56,6 +56,17 @@ def _grid(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"{text!r}: use cells per axis, e.g. 4x4") from e
 
 
+def _recipe_args(p: argparse.ArgumentParser) -> None:
+    """--data, --set, --device: how a recipe given instead of a dataset is generated."""
+    p.add_argument("--data", type=Path, default=None,
+                   help="for a recipe: where to generate it (default data/<recipe stem>)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="for a recipe: override a value, as in `torchmix generate --set`")
+    p.add_argument("--device", default="cpu",
+                   help="for a recipe: device for generation (default cpu)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="torchmix export",
@@ -98,13 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="upload to the Hugging Face Hub afterwards (needs a token; off by "
                          "default)")
     lr.add_argument("--private", action="store_true", help="with --push: a private repo")
-    lr.add_argument("--data", type=Path, default=None,
-                    help="for a recipe: where to generate it (default data/<recipe stem>)")
-    lr.add_argument("--set", dest="overrides", action="append", default=[],
-                    metavar="KEY=VALUE",
-                    help="for a recipe: override a value, as in `torchmix generate --set`")
-    lr.add_argument("--device", default="cpu",
-                    help="for a recipe: device for generation (default cpu)")
+    _recipe_args(lr)
     lr.add_argument("-q", "--quiet", action="store_true", help="no per-episode progress")
     lb = sub.add_parser(
         "lagrangebench", help="a LagrangeBench 0.2.0 dataset (constant N, typed phases)",
@@ -122,13 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output folder (must be empty or absent)")
     lb.add_argument("--overwrite", action="store_true",
                     help="replace an earlier LagrangeBench export in --out")
-    lb.add_argument("--data", type=Path, default=None,
-                    help="for a recipe: where to generate it (default data/<recipe stem>)")
-    lb.add_argument("--set", dest="overrides", action="append", default=[],
-                    metavar="KEY=VALUE",
-                    help="for a recipe: override a value, as in `torchmix generate --set`")
-    lb.add_argument("--device", default="cpu",
-                    help="for a recipe: device for generation (default cpu)")
+    _recipe_args(lb)
     lb.add_argument("-q", "--quiet", action="store_true", help="no per-trajectory progress")
     return p
 
