@@ -480,11 +480,12 @@ class Unmixing(Family):
 
 
 from .bodied import BODY_FAMILIES  # noqa: E402 - they build on the helpers above
+from .pour import POUR_FAMILIES  # noqa: E402
 from .pouring import POURING_FAMILIES  # noqa: E402
 
 FAMILIES: dict[str, Family] = {f.name: f for f in (DamBreak(), DropPool(), RayleighTaylor(),
                                                     Unmixing(), *BODY_FAMILIES,
-                                                    *POURING_FAMILIES)}
+                                                    *POURING_FAMILIES, *POUR_FAMILIES)}
 """The registered families by name."""
 
 

@@ -222,8 +222,11 @@ def _write_frame(sample: Sample, writer: tio.TrajectoryWriter, state: tm.State, 
     _check_frame(x, v, a, sample.scene, t, active_count)
     bx, bv = body_frame(sample, state.t)
     act = sample.actuation
+    if hasattr(act, "observe"):  # a closed-loop controller (datagen.pour) sees frame t
+        act.observe(t, state)
     extras = None if act is None else {"action": act.action[t],
-                                       "body_state": act.body_state[t]}
+                                       "body_state": act.body_state[t],
+                                       **(act.extras(t) if hasattr(act, "extras") else {})}
     writer.write_frame(x, v, a, body_x=bx, body_v=bv, extras=extras,
                        active_count=active_count)
 
@@ -355,7 +358,8 @@ def _open_writer(recipe: Recipe, out: Path, task: Task, sample: Sample, seed: in
     per_frame = None
     act = sample.actuation
     if act is not None:
-        per_frame = {"action": act.action.shape[1], "body_state": act.body_state.shape[1]}
+        per_frame = {"action": act.action.shape[1], "body_state": act.body_state.shape[1],
+                     **getattr(act, "extra_widths", {})}
         attrs.update(task=act.task, action_names=json.dumps(act.action_names),
                      body_state_names=json.dumps(act.state_names))
     return tio.TrajectoryWriter(
