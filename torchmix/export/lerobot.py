@@ -32,6 +32,28 @@ plus LeRobot's own ``timestamp``, ``frame_index``, ``episode_index``, ``index`` 
 ``task_index``; the task text of each episode is the trajectory's ``task`` attribute
 (e.g. "stir until mixed"). ``fps`` is ``1 / frame_dt`` of the dataset and must be a
 whole number. K is the dataset's largest phase count (missing phases are zero).
+
+Pouring episodes (the ``pour`` family, per-frame ``fill`` / ``reward`` / ``success``,
+see :mod:`torchmix.envs.pour`) get, in addition:
+
+=================================== ============== ===========================================
+``observation.environment_state``   float32        ``[fill (9), goal (4), grid (G*K)]``: the
+                                    [13 + G*K]     volume [m^D] of each phase (padded to 3) in
+                                                   the target, spilled and in the cup; the
+                                                   goal volume and the target phase one-hot;
+                                                   the coarse grid as above
+``observation.fluid`` (opt-in,      float32        positions [m] and fractions (padded to 3)
+``fluid_particles=n``)              [n*(D+3)]      of a fixed subset of n fluid particles
+                                                   (:func:`fluid_subset`: evenly spaced
+                                                   particle indices, the same every frame)
+``next.reward`` / ``next.success``  float32 / bool reward and success of frame t + 1 (the
+                                                   frame the action leads to; the last
+                                                   frame repeats its own)
+``next.done``                       bool           True on the episode's last frame
+=================================== ============== ===========================================
+
+The task text names the goal (e.g. "pour 31 cm^2 of the blue liquid (phase 1) into the
+container without spilling").
 """
 
 from __future__ import annotations
@@ -65,6 +87,10 @@ CAMERAS = {2: {"front": "xy"}, 3: {"front": "xz", "side": "yz", "top": "xy"}}
 DEFAULT_RESOLUTION = (160, 120)
 DEFAULT_GRID = {2: (4, 4), 3: (4, 4, 4)}
 TASKS = {"paddle_stir": "stir until mixed", "gear_stir": "stir until mixed"}
+POUR_EXTRAS = ("fill", "reward", "success")
+"""Per-frame datasets of a pouring episode (``datagen.pour``)."""
+KMAX_POUR = 3
+"""Phases in the pouring measures' fixed layout (:data:`torchmix.envs.pour.KMAX`)."""
 """Fallback task texts by family (when a trajectory has no ``task`` attribute)."""
 
 
@@ -152,7 +178,8 @@ def find_episodes(root: Path, meta: dict, splits: Sequence[str]) -> tuple[list[E
                 a = tio.decode_attrs(g.attrs)
                 these = {"action": list(a.get("action_names") or []),
                          "state": list(a.get("body_state_names") or []),
-                         "shape": (g["action"].shape[1], g["body_state"].shape[1])}
+                         "shape": (g["action"].shape[1], g["body_state"].shape[1]),
+                         "pour": all(n in g for n in POUR_EXTRAS)}
                 if names is None:
                     names = these
                 elif these != names:
@@ -257,6 +284,54 @@ def build_features(cams: dict, resolution, state_names, action_names, grid: Grid
     return feats
 
 
+def pour_features(feats: dict, grid: Grid, dim: int, fluid_particles: int | None) -> dict:
+    """``feats`` with the pouring episodes' features (see the module docstring)."""
+    K = KMAX_POUR
+    names = [f"{w}_{k}" for w in ("in_target", "spilled", "in_cup") for k in range(K)]
+    names += ["goal"] + [f"target_phase{k}" for k in range(K)] + grid.names()
+    feats = dict(feats)
+    feats["observation.environment_state"] = {"dtype": "float32", "shape": (len(names),),
+                                              "names": names}
+    if fluid_particles:
+        ax = "xy" if dim == 2 else "xyz"
+        fn = [f"p{i}_{c}" for i in range(fluid_particles)
+              for c in [*ax, *(f"alpha{k}" for k in range(K))]]
+        feats["observation.fluid"] = {"dtype": "float32", "shape": (len(fn),), "names": fn}
+    feats["next.reward"] = {"dtype": "float32", "shape": (1,), "names": None}
+    feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
+    feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
+    return feats
+
+
+def fluid_subset(fluid_count: int, n: int) -> np.ndarray:
+    """Indices [n] of the fixed fluid subset: evenly spaced over the particle rows (the
+    same particles every frame; repeated when the scene has fewer than n)."""
+    return np.round(np.linspace(0, max(fluid_count - 1, 0), n)).astype(np.int64)
+
+
+def fluid_feature(x: np.ndarray, alpha: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """float32 [n (D + 3)]: positions and fractions (padded to 3) of particles ``idx``."""
+    a = np.zeros((len(idx), KMAX_POUR))
+    a[:, : alpha.shape[1]] = alpha[idx]
+    return np.concatenate([x[idx], a], 1).reshape(-1).astype(np.float32)
+
+
+def pour_environment_state(fill: np.ndarray, goal: float, target_phase: int,
+                           grid_state: np.ndarray) -> np.ndarray:
+    """float32 ``[fill (9), goal (4), grid]`` of one frame (see the module docstring)."""
+    g = np.zeros(1 + KMAX_POUR)
+    g[0] = goal
+    g[1 + int(target_phase)] = 1.0
+    return np.concatenate([np.asarray(fill, np.float64).reshape(-1), g,
+                           grid_state]).astype(np.float32)
+
+
+def _pour_extras(src: Path, ep: Episode) -> dict[str, np.ndarray]:
+    with tio.open_split(src, ep.split) as f:
+        g = tio.get_group(f, ep.key)
+        return {n: g[n][:] for n in POUR_EXTRAS}
+
+
 def _prepare_root(root: Path, overwrite: bool) -> None:
     if not root.exists():
         return
@@ -279,6 +354,7 @@ def export_lerobot(
     resolution: tuple[int, int] = DEFAULT_RESOLUTION,
     grid: Sequence[int] | None = None,
     max_episodes: int | None = None,
+    fluid_particles: int | None = None,
     crf: int | None = None,
     overwrite: bool = False,
     push: bool = False,
@@ -298,6 +374,8 @@ def export_lerobot(
         resolution: (width, height) of the videos [px], even.
         grid: cells per axis of the environment-state grid (default 4 per axis).
         max_episodes: export at most this many episodes.
+        fluid_particles: pouring episodes: add ``observation.fluid``, the positions and
+            fractions of this many fluid particles (a fixed subset); default off.
         crf: video quality (lower is better; default LeRobot's).
         push: upload to the Hugging Face Hub afterwards (needs a token and network).
 
@@ -327,6 +405,12 @@ def export_lerobot(
     state_names = names["state"] or [f"s{i}" for i in range(names["shape"][1])]
     action_names = names["action"] or [f"a{i}" for i in range(names["shape"][0])]
     features = build_features(cams, resolution, state_names, action_names, g)
+    pour = bool(names.get("pour"))
+    if pour:
+        features = pour_features(features, g, dim, fluid_particles)
+    elif fluid_particles:
+        raise ExportError("fluid_particles: only pouring episodes (family 'pour') carry "
+                          "the fluid state; leave it out for this dataset")
     outp = Path(root)
     _prepare_root(outp, overwrite)
     kw: dict[str, Any] = {}
@@ -345,7 +429,12 @@ def export_lerobot(
             nf = int(a["fluid_count"])
             V0 = float(a.get("rest_volume", float(a["spacing"]) ** dim))
             ptype = tr["particle_type"]
-            for t in range(tr["position"].shape[0]):
+            T = tr["position"].shape[0]
+            if pour:
+                ex = _pour_extras(src, ep)
+                goal, kt = float(a["params"]["goal"]), int(a["params"]["target_phase"])
+                sub = fluid_subset(nf, fluid_particles) if fluid_particles else None
+            for t in range(T):
                 x = tr["position"][t]
                 alpha = tr["volume_fraction"][t]
                 frame = {
@@ -355,6 +444,15 @@ def export_lerobot(
                 frame["observation.state"] = tr["body_state"][t].astype(np.float32)
                 frame["observation.environment_state"] = g.summarise(x[:nf], alpha[:nf], V0)
                 frame["action"] = tr["action"][t].astype(np.float32)
+                if pour:
+                    frame["observation.environment_state"] = pour_environment_state(
+                        ex["fill"][t], goal, kt, frame["observation.environment_state"])
+                    if sub is not None:
+                        frame["observation.fluid"] = fluid_feature(x[:nf], alpha[:nf], sub)
+                    n1 = min(t + 1, T - 1)
+                    frame["next.reward"] = ex["reward"][n1].astype(np.float32)
+                    frame["next.success"] = ex["success"][n1] > 0.5
+                    frame["next.done"] = np.array([t == T - 1])
                 frame["task"] = ep.task
                 ds.add_frame(frame)
             ds.save_episode()
