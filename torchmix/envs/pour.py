@@ -18,8 +18,7 @@ right wall, the point it pours over and turns about.
 Action ``[v_x, (v_y,) v_z, omega]`` (the layout of the ``datagen`` bodied families):
 the lip's velocity [m/s] and the angular velocity about the lip [rad/s] (2D:
 counter-clockwise positive, so pouring to the right is omega < 0; 3D: about +y, so
-pouring towards +x is omega > 0 ... given as the same sign convention as 2D, see
-:attr:`PourTask.tilt_sign`), held for one control frame. Commands are clipped to
+see :attr:`PourTask.tilt_sign`; 3D is drafted, not tested), held for one control frame. Commands are clipped to
 ``max_speed`` / ``max_omega`` and to the workspace (the lip stays in a box that keeps
 the whole cup inside the container and above the target's rim; the tilt stays within
 ``[-max_tilt, 0.2]`` rad towards the target).
@@ -456,10 +455,11 @@ class Demonstrator:
     """A scripted closed-loop pouring policy with randomised timing and noise.
 
     Phases: wait (a random pause), move (the lip to the task's pour point, a
-    proportional controller with a random gain and acceleration limit), tilt (fast to a random angle near
-    where the liquid reaches the lip, then slowly on while pouring), return upright
-    (when what has left the cup reaches the goal less a random lead) and hold. Gaussian noise is added to every command. It sees what a robot
-    with a scale would: the pose and the fill measures.
+    proportional controller with a random gain and acceleration limit), tilt (fast to
+    a random angle near where the liquid reaches the lip, then slowly on while
+    pouring), return upright (when what has left the cup reaches the goal less a
+    random lead) and hold. Gaussian noise is added to every command. It sees what a
+    robot with a scale would: the pose and the fill measures.
     """
 
     def __init__(self, task: PourTask, rng: np.random.Generator) -> None:
