@@ -17,9 +17,9 @@ right wall, the point it pours over and turns about.
 
 Action ``[v_x, (v_y,) v_z, omega]`` (the layout of the ``datagen`` bodied families):
 the lip's velocity [m/s] and the angular velocity about the lip [rad/s] (2D:
-counter-clockwise positive, so pouring to the right is omega < 0; 3D: about +y, so
-see :attr:`PourTask.tilt_sign`; 3D is drafted, not tested), held for one control frame. Commands are clipped to
-``max_speed`` / ``max_omega`` and to the workspace (the lip stays in a box that keeps
+counter-clockwise positive, so pouring to the right is omega < 0; 3D: see
+:attr:`PourTask.tilt_sign`; 3D is drafted, not tested), held for one control frame.
+Commands are clipped to ``max_speed`` / ``max_omega`` and to the workspace (the lip stays in a box that keeps
 the whole cup inside the container and above the target's rim; the tilt stays within
 ``[-max_tilt, 0.2]`` rad towards the target).
 
