@@ -20,8 +20,8 @@ the lip's velocity [m/s] and the angular velocity about the lip [rad/s] (2D:
 counter-clockwise positive, so pouring to the right is omega < 0; 3D: see
 :attr:`PourTask.tilt_sign`; 3D is drafted, not tested), held for one control frame.
 Commands are clipped to ``max_speed`` / ``max_omega`` and to the workspace (the lip
-stays in a box that keeps the whole cup inside the container and above the target's rim; the tilt stays within
-``[-max_tilt, 0.2]`` rad towards the target).
+stays in a box that keeps the whole cup inside the container and above the target's rim;
+the tilt stays within ``[-max_tilt, 0.2]`` rad towards the target).
 
 Fill measures [3 KMAX] per frame (m^D, phases padded to :data:`KMAX`)::
 
