@@ -9,7 +9,6 @@ import torch
 from torchmix import ops
 from torchmix.kernels import density as k_density
 
-
 SID = torch.zeros(16, dtype=torch.int32)  # one scene: every row's scene id is 0
 GAMMA_ON = torch.ones(1, dtype=torch.int32)
 

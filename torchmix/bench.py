@@ -22,6 +22,7 @@ import time
 import torch
 
 from . import scenes
+from .pressure.wcsph import stiffest_wcsph
 from .solver import Simulator, step
 from .state import State
 
@@ -128,7 +129,6 @@ def paper(device: torch.device, warmup: int, steps: int) -> None:
     """The paper's 3D dam break (Fig. 4 setting, ~203k particles): ours with IISPH and
     DFSPH at dt 1 ms, and the previous work (Ren et al. 2014, WCSPH, dt 0.2 ms) measured
     in the same run as the peer, next to the paper's 6.7 s per frame on a GTX 1080."""
-    from .reproduce import stiffest_wcsph  # (reproduce imports this module)
 
     def sc(**kw):
         return scenes.dam_break(dim=3, spacing=0.01, container=(1.6, 0.67, 0.6),

@@ -660,7 +660,7 @@ class Engine:
         tabs = (self._tables0 if params is None or params is self.params0
                 else self._param_tables(params))
         scope = contextlib.nullcontext() if grad else torch.no_grad()
-        t, D, h, sigma, V0, dt = self._t, self.D, self.h, self.sigma, self.V0, self.dt
+        t, h, sigma, V0, dt = self._t, self.h, self.sigma, self.V0, self.dt
         with scope, self._stream_scope():
             x = self._pad(c, "x", frame.x)
             v = self._pad(c, "v", frame.v)

@@ -27,7 +27,7 @@ import torch
 
 from . import render, scenes
 from .bench import device_name
-from .scene import WCSPH_CFL_MAX
+from .pressure.wcsph import stiffest_wcsph
 from .solver import SimulationError, step
 
 FRAME = 1.0 / 30.0
@@ -52,16 +52,6 @@ class Run:
 def _sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def stiffest_wcsph(scene):
-    """The WCSPH scene with the stiffest equation of state its dt allows (90 % of the
-    acoustic CFL limit), so that the baseline runs at the paper's dt with the least
-    compression."""
-    if scene.solver != "wcsph":
-        return scene
-    c = 0.9 * WCSPH_CFL_MAX * scene.h / scene.dt
-    return scene.replace(wcsph_compression=min((scene.speed_scale / c) ** 2, 0.1))
 
 
 def simulate(scene, label, seconds, device, keep_frames=(), emitted_phase=None) -> Run:

@@ -100,9 +100,10 @@ def build(s):
         kappa_out: wp.array(dtype=s),
         err_sum: wp.array(dtype=wp.float64),
     ):
-        """One relaxed Jacobi update (relaxation ``omega`` [B]) in scenes whose solve goes
-        on (``active``; elsewhere kappa_out = kappa_in); the error max(predicted rho_hat - 1, 0) of kappa_in goes
-        into the scene's float64 ``err_sum``."""
+        """One relaxed Jacobi update (relaxation ``omega`` [B]) in scenes whose solve
+        goes on (``active``; elsewhere kappa_out = kappa_in); the error
+        max(predicted rho_hat - 1, 0) of kappa_in goes into the scene's float64
+        ``err_sum``."""
         i = wp.tid()
         b = sid[i]
         if active[b] == 0 or live[i] == 0:

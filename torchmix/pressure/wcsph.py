@@ -6,7 +6,18 @@ from __future__ import annotations
 import torch
 
 from ..kernels import wcsph as k_wcsph
+from ..scene import WCSPH_CFL_MAX
 from . import PressureSolver, register
+
+
+def stiffest_wcsph(scene):
+    """The WCSPH scene with the stiffest equation of state its dt allows (90 % of the
+    acoustic CFL limit), so that the baseline runs at the paper's dt with the least
+    compression; other solvers' scenes unchanged."""
+    if scene.solver != "wcsph":
+        return scene
+    c = 0.9 * WCSPH_CFL_MAX * scene.h / scene.dt
+    return scene.replace(wcsph_compression=min((scene.speed_scale / c) ** 2, 0.1))
 
 
 @register("wcsph")
