@@ -16,10 +16,9 @@ import time
 import torch
 
 import torchmix as tm
-from torchmix import engine
 import torchmix.ops as ops
 from torchmix import batch as tb
-from torchmix import scenes
+from torchmix import engine, scenes
 
 
 def tiny_scenes(n: int, spacing: float = 0.05):

@@ -8,8 +8,7 @@ import torch
 
 import torchmix as tm
 from torchmix import batch as tb
-from torchmix import engine
-from torchmix import scenes
+from torchmix import engine, scenes
 from torchmix.solver import SimulationError
 
 SP = 0.05
