@@ -16,7 +16,6 @@ from __future__ import annotations
 import pytest
 import reference as ref
 import torch
-import warp as wp
 from test_kernels import make_case
 
 import torchmix as tm
@@ -26,6 +25,7 @@ from torchmix.kernels import dfsph as k_dfsph
 from torchmix.kernels import forces as k_forces
 from torchmix.kernels import iisph as k_iisph
 from torchmix.kernels import mixture as k_mixture
+from torchmix.kernels import neighbors as k_nbr
 from torchmix.kernels import wcsph as k_wcsph
 from torchmix.solver import Params, rollout
 
@@ -68,19 +68,37 @@ def case(dim=2, seed=0):
 
 
 def grav(c):
+    """Gravity as the per-scene table of a one-scene case: [1, 3]."""
     return torch.tensor([c.gravity], dtype=F64)
 
 
 def p1(value):
+    """A per-scene parameter of a one-scene case: the table [1]."""
     return torch.tensor([value], dtype=F64)
+
+
+# The kernels serve B >= 1 stacked scenes; the op tests run one (B = 1): every row in
+# scene 0 (sid), in use (live), the scene's solve going on (active), its switches on.
+def sid(c):
+    return torch.zeros(c.n, dtype=torch.int32)
+
+
+def ones(n):
+    """int32 ones: ``live`` [N], ``active`` [1], a scene's mixture / use_gamma switch [1]."""
+    return torch.ones(n, dtype=torch.int32)
+
+
+def table(rho_k):
+    """Phase densities [K] as the per-scene table [1, K] (a view: gradients flow back)."""
+    return rho_k[None, :]
 
 
 # -- every op, float64 gradcheck ------------------------------------------------------
 def test_op_mixture_props():
     c = case()
     def f(alpha, rho_k):
-        return ops.launch(k_density.F64.mixture_props, c.n, [alpha, rho_k, 1],
-                          [z(c.n), z(c.n)])
+        return ops.launch(k_density.F64.mixture_props, c.n,
+                          [alpha, table(rho_k), sid(c), ones(1)], [z(c.n), z(c.n)])
     assert gradcheck(f, req(c.alpha, c.rho_k))
 
 
@@ -90,15 +108,18 @@ def _geo(c, x, xb):
 
 def test_op_density():
     c = case()
-    health = torch.zeros(4, dtype=torch.int32)
+    health = torch.zeros(k_nbr.HEALTH_SIZE, dtype=torch.int32)
     def f(x, xb, vol_b):
         return ops.launch(k_density.F64.density, c.n, _geo(c, x, xb) + [
-            vol_b, c.V0, c.h, c.sigma, _v3(-1.0), _v3(1.0)], [z(c.n), health])[0]
+            vol_b, c.V0, c.h, c.sigma, sid(c), ones(c.n), _v3(-1.0), _v3(1.0)],
+            [z(c.n), health])[0]
     assert gradcheck(f, req(c.x, c.xb, c.vol_b))
+    assert health.tolist() == [0] * k_nbr.HEALTH_SIZE
 
 
 def _v3(val):
-    return wp.vec3d(val, val, val)
+    """A domain bound (lo / hi) as the per-scene vec3 table of a one-scene case."""
+    return torch.full((1, 3), val, dtype=F64)
 
 
 def test_op_factor():
@@ -119,7 +140,7 @@ def test_op_kappa(divergence):
     def f(x, v, xb, vb, vol_b, rho_hat, fac):
         return ops.launch(k_dfsph.F64.kappa, c.n, [
             x, v, c.nbr, c.count, xb, vb, c.bnbr, c.bcount, vol_b, rho_hat, fac, c.V0, c.h,
-            c.sigma, c.dt, divergence], [z(c.n), z(c.n)])[0]
+            c.sigma, c.dt, divergence, sid(c), ones(c.n), ones(1)], [z(c.n), z(1)])[0]
     assert gradcheck(f, req(c.x, c.v, c.xb, c.vb, c.vol_b, c.rho_hat, factor))
 
 
@@ -141,11 +162,13 @@ def test_op_pressure(name):
     c = case(seed=2)
     kern = getattr(k_dfsph.F64, name)
     def f(x, xb, vol_b, rho0, gamma, kappa, v):
-        extra = [c.dt, v] if name == "apply_pressure" else []
+        # apply_pressure: accumulate 0 (the differentiable path), ksum untouched
+        extra = [c.dt, sid(c), ones(1), 0, v] if name == "apply_pressure" else []
+        ksum = [z(c.n)] if name == "apply_pressure" else []
         wall = ops.launch(k_dfsph.F64.wall_term, c.n, _geo(c, x, xb) + [
             vol_b, rho0, c.h, c.sigma], [z(c.n, 3)])[0]
         return ops.launch(kern, c.n, [x, c.nbr, c.count, wall, rho0, gamma, kappa, c.V0,
-                                      c.h, c.sigma, *extra], [z(c.n, 3)])[0]
+                                      c.h, c.sigma, *extra], [z(c.n, 3), *ksum])[0]
     assert gradcheck(
         f, req(c.x, c.xb, c.vol_b, c.rho0, c.gamma, _kappa(c, 3), c.v))
 
@@ -157,7 +180,8 @@ def test_op_nonpressure(use_mixture):
     def f(x, v, accel, xb, vb, vol_b, rho_hat, rho0, gamma, tau, g, nu):
         return ops.launch(k_forces.F64.nonpressure, c.n, [
             x, v, accel, c.nbr, c.count, xb, vb, c.bnbr, c.bcount, vol_b, rho_hat, rho0, gamma,
-            tau, g, nu, c.V0, c.h, c.sigma, c.dt, use_mixture], [z(c.n, 3)])[0]
+            tau, sid(c), g, nu, use_mixture * ones(1), c.V0, c.h, c.sigma, c.dt],
+            [z(c.n, 3)])[0]
     assert gradcheck(f, req(c.x, c.v, c.accel, c.xb, c.vb, c.vol_b, c.rho_hat,
                                            c.rho0, c.gamma, tau, grav(c), p1(0.15)))
 
@@ -173,8 +197,8 @@ def test_op_advect():
 def test_op_drift_stress():
     c = case()
     def f(alpha, accel, rho0, rho_k, g, Cm):
-        return ops.launch(k_mixture.F64.drift_stress, c.n, [alpha, accel, rho0, rho_k, g, Cm],
-                          [z(c.n, 3, 3)])[0]
+        return ops.launch(k_mixture.F64.drift_stress, c.n, [
+            alpha, accel, rho0, table(rho_k), sid(c), g, Cm, ones(1)], [z(c.n, 3, 3)])[0]
     assert gradcheck(f, req(c.alpha, c.accel, c.rho0, c.rho_k, grav(c),
                                            p1(0.01)))
 
@@ -184,8 +208,8 @@ def test_op_phase_exchange():
     guard = torch.zeros(1, dtype=torch.int32)
     def f(x, alpha, accel, rho_hat, rho0, rho_k, g, Cm, Dm):
         return ops.launch(k_mixture.F64.phase_exchange, c.n, [
-            x, alpha, accel, c.nbr, c.count, rho_hat, rho0, rho_k, g, Cm, Dm, c.V0, c.h,
-            c.sigma, c.dt], [z(c.n, 3), guard])[0]
+            x, alpha, accel, c.nbr, c.count, rho_hat, rho0, table(rho_k), sid(c), g, Cm, Dm,
+            ones(1), c.V0, c.h, c.sigma, c.dt], [z(c.n, 3), guard])[0]
     assert gradcheck(f, req(c.x, c.alpha, c.accel, c.rho_hat, c.rho0, c.rho_k,
                                            grav(c), p1(0.02), p1(0.002)))
     assert int(guard) == 0  # the guard (a kink) stayed off
@@ -204,14 +228,15 @@ def test_op_ren_drift_and_exchange():
     ga = 0.5 * torch.randn(c.n, 3, 3, generator=torch.Generator().manual_seed(7), dtype=F64)
     def drift(alpha, grad_alpha, accel, rho0, rho_k, g, Cm, Dm):
         return ops.launch(k_mixture.F64.ren_drift, c.n, [
-            alpha, grad_alpha, accel, rho0, rho_k, g, Cm, Dm], [z(c.n, 3, 3), z(c.n, 3, 3)])
+            alpha, grad_alpha, accel, rho0, table(rho_k), sid(c), g, Cm, Dm, ones(1)],
+            [z(c.n, 3, 3), z(c.n, 3, 3)])
     assert gradcheck(drift, req(c.alpha, ga, c.accel, c.rho0, c.rho_k, grav(c),
                                                p1(0.01), p1(0.002)))
     flux = 0.01 * ga
     def exchange(x, alpha, flux, rho_hat):
         return ops.launch(k_mixture.F64.ren_exchange, c.n, [
-            x, alpha, flux, c.nbr, c.count, rho_hat, c.V0, c.h, c.sigma, c.dt],
-            [z(c.n, 3)])[0]
+            x, alpha, flux, c.nbr, c.count, rho_hat, c.V0, c.h, c.sigma, c.dt, sid(c),
+            ones(1)], [z(c.n, 3)])[0]
     assert gradcheck(exchange, req(c.x, c.alpha, flux, c.rho_hat))
 
 
@@ -230,8 +255,8 @@ def test_op_iisph():
                                        dtype=F64)
     def jac(x, xb, vol_b, a_p, rho_adv, fac, kappa):
         return ops.launch(k_iisph.F64.jacobi, c.n, _geo(c, x, xb) + [
-            vol_b, a_p, rho_adv, fac, kappa, c.V0, c.h, c.sigma, c.dt, 0.5],
-            [z(c.n), z(c.n)])[0]
+            vol_b, a_p, rho_adv, fac, kappa, c.V0, c.h, c.sigma, c.dt, p1(0.5), sid(c),
+            ones(c.n), ones(1)], [z(c.n), z(1)])[0]
     assert gradcheck(jac, req(c.x, c.xb, c.vol_b, a_p, rho_adv, factor,
                                              _kappa(c, 11)))
 
@@ -241,8 +266,8 @@ def test_op_tait_kappa():
     rho_hat = 1.0 + 0.02 * torch.randn(c.n, generator=torch.Generator().manual_seed(12),
                                        dtype=F64).abs()
     def f(rho_hat, rho0):
-        return ops.launch(k_wcsph.F64.tait_kappa, c.n, [rho_hat, rho0, 400.0],
-                          [z(c.n), z(c.n)])[0]
+        return ops.launch(k_wcsph.F64.tait_kappa, c.n,
+                          [rho_hat, rho0, sid(c), ones(c.n), p1(400.0)], [z(c.n), z(1)])[0]
     assert gradcheck(f, req(rho_hat, c.rho0))
 
 
@@ -460,8 +485,9 @@ def test_cuda_op_gradcheck():
     cu = {k: (v.cuda() if isinstance(v, torch.Tensor) else v) for k, v in c.__dict__.items()}
     def f(x, alpha, accel, rho_hat, rho0, rho_k, g, Cm, Dm):
         return ops.launch(k_mixture.F64.phase_exchange, c.n, [
-            x, alpha, accel, cu["nbr"], cu["count"], rho_hat, rho0, rho_k, g, Cm, Dm, c.V0,
-            c.h, c.sigma, c.dt], [z(c.n, 3).cuda(), guard])[0]
+            x, alpha, accel, cu["nbr"], cu["count"], rho_hat, rho0, table(rho_k),
+            sid(c).cuda(), g, Cm, Dm, ones(1).cuda(), c.V0, c.h, c.sigma, c.dt],
+            [z(c.n, 3).cuda(), guard])[0]
     ins = [cu["x"], cu["alpha"], cu["accel"], cu["rho_hat"], cu["rho0"], cu["rho_k"],
            grav(c).cuda(), p1(0.02).cuda(), p1(0.002).cuda()]
     assert gradcheck(f, req(*ins))

@@ -4,8 +4,14 @@ Tiny random inputs (20-60 fluid particles, 10-30 boundary particles) in 2D and 3
 kernels run in float64 on Warp's CPU backend and must match the reference to ~1e-10
 relative; one test repeats the chain in float32 with a loose tolerance. Outputs are
 filled with NaN (or an impossible integer) before each launch so that a value the
-kernel fails to write cannot pass. Neighbour lists for the kernels come from the
-brute-force reference, so only ``test_neighbor_list*`` depend on the hash grid.
+kernel fails to write cannot pass; the per-scene float64 error sums are accumulators
+and start at 0. Neighbour lists for the kernels come from the brute-force reference,
+so only ``test_neighbor_list*`` depend on the hash grid.
+
+The kernels serve B >= 1 stacked scenes (scene id ``sid`` per row, per-scene tables
+indexed by it, ``live`` rows, ``active`` scenes); most cases here are one scene
+(B = 1: sid 0, every row live, the scene active), and the ``*_two_scenes`` tests
+check the batched semantics on two stacked cases.
 """
 
 from __future__ import annotations
@@ -20,9 +26,11 @@ import warp as wp
 from torchmix.kernels import density as k_density
 from torchmix.kernels import dfsph as k_dfsph
 from torchmix.kernels import forces as k_forces
+from torchmix.kernels import iisph as k_iisph
 from torchmix.kernels import mixture as k_mixture
 from torchmix.kernels import neighbors as k_nbr
 from torchmix.kernels import sph as k_sph
+from torchmix.kernels import wcsph as k_wcsph
 from torchmix.scene import cubic_spline_np, cubic_spline_sigma
 
 F64 = torch.float64
@@ -55,22 +63,47 @@ def warr(t):
     return wp.from_torch(t.contiguous())
 
 
-def V3(values, dtype):
-    return (wp.vec3d if dtype == torch.float64 else wp.vec3)(*[float(c) for c in values])
-
-
 def P1(value, dtype):
-    """A physical parameter as the 1-element array the kernels take (for its adjoint)."""
+    """A per-scene parameter of a one-scene case: the table [B = 1] the kernels take
+    (an array, which is also what gives it an adjoint)."""
     return warr(torch.tensor([float(value)], dtype=dtype))
 
 
 def G1(values, dtype):
-    """Gravity as a 1-element vec3 array."""
+    """A per-scene vec3 of a one-scene case (gravity, the domain's lo / hi): [1] vec3."""
     return wvec(torch.tensor([[float(c) for c in values]], dtype=dtype))
+
+
+def I32(values):
+    """An int32 array: scene ids, live / active flags, per-scene switches."""
+    return warr(torch.as_tensor(values, dtype=torch.int32))
+
+
+def SID(n):
+    """The scene ids of a one-scene case: every row in scene 0."""
+    return I32([0] * n)
+
+
+def ONES(n):
+    """n ones (int32): ``live`` [N] of a case whose rows are all in use, ``active`` [1]
+    of a scene whose solve goes on, a scene's mixture / use_gamma switch [1]."""
+    return I32([1] * n)
+
+
+def RK(rho_k):
+    """Phase densities [K] (or [B, K] already) as the per-scene table [B, K]."""
+    return warr(rho_k if rho_k.dim() == 2 else rho_k[None, :])
 
 
 def poison(*shape, dtype=F64):
     return torch.full(shape, float("nan"), dtype=dtype)
+
+
+def err_sums(b=1):
+    """Per-scene float64 error sums [B]. Accumulators (atomics), so they start at 0 (as
+    ``solve.solve_reset`` leaves them), not NaN; the tests compare them with reference
+    sums that are > 0, so a kernel that adds nothing fails."""
+    return torch.zeros(b, dtype=F64)
 
 
 def launch(kernel, n, inputs):
@@ -195,6 +228,46 @@ def with_positions(c, x):
                    "bcount": bcount, "nbr_mask": mask, "bnbr_mask": bmask})
 
 
+def stack(*cases):
+    """Cases stacked as the engine stacks scenes: scene b's fluid rows (and boundary
+    rows) after those of scene b - 1, neighbour indices shifted to the stacked rows,
+    lists padded to one capacity (only ``count`` entries are read), block-diagonal
+    masks, ``rho_k`` as the table [B, K]. Returns (case, sid [N] list). The kernels
+    take V0, h, sigma and dt once for all scenes, so the cases must agree on them."""
+    c0 = cases[0]
+    for c in cases:
+        assert (c.dim, c.h, c.sigma, c.V0, c.dt) == (c0.dim, c0.h, c0.sigma, c0.V0, c0.dt)
+    n, nb = sum(c.n for c in cases), sum(c.xb.shape[0] for c in cases)
+    cap = max(c.nbr.shape[1] for c in cases)
+    bcap = max(c.bnbr.shape[1] for c in cases)
+    nbr = torch.arange(n, dtype=torch.int32)[:, None].repeat(1, cap)
+    bnbr = torch.zeros(n, bcap, dtype=torch.int32)
+    mask = torch.zeros(n, n, dtype=torch.bool)
+    bmask = torch.zeros(n, nb, dtype=torch.bool)
+    sid, off, boff = [], 0, 0
+    for b, c in enumerate(cases):
+        r, rb = slice(off, off + c.n), slice(boff, boff + c.xb.shape[0])
+        nbr[r, : c.nbr.shape[1]] = c.nbr + off
+        bnbr[r] = boff
+        bnbr[r, : c.bnbr.shape[1]] = c.bnbr + boff
+        mask[r, r] = c.nbr_mask
+        bmask[r, rb] = c.bnbr_mask
+        sid += [b] * c.n
+        off, boff = off + c.n, boff + c.xb.shape[0]
+    cat = {k: torch.cat([getattr(c, k) for c in cases])
+           for k in ("x", "v", "accel", "alpha", "rho_hat", "rho0", "gamma", "xb", "vb",
+                     "vol_b", "count", "bcount")}
+    out = Case(**{**c0.__dict__, **cat, "rho_k": torch.stack([c.rho_k for c in cases]),
+                  "nbr": nbr, "bnbr": bnbr, "nbr_mask": mask, "bnbr_mask": bmask})
+    return out, sid
+
+
+def rows_of(cases, b):
+    """The stacked rows of scene b (see :func:`stack`)."""
+    off = sum(c.n for c in cases[:b])
+    return slice(off, off + cases[b].n)
+
+
 DIMS = pytest.mark.parametrize("dim", [2, 3])
 
 
@@ -272,22 +345,28 @@ def test_spline(dim, dtype):
 
 
 # -- neighbors ------------------------------------------------------------------------
-def _hash_grid(points, dim):
+def _hash_grid(points, dim, groups=None):
+    """The grouped hash grid of ``points`` (group = scene id; all 0 by default)."""
     k = k_nbr.F64
     pf = torch.full((points.shape[0], 3), float("nan"), dtype=torch.float32)
     launch(k.to_vec3f, points.shape[0], [wvec(points), wvec(pf)])
     assert torch.equal(pf, points.float()), "to_vec3f"
     grid = wp.HashGrid(*((32, 32, 32) if dim == 3 else (64, 64, 1)), device=DEV)
-    grid.build(wvec(pf), float(H))
+    if groups is None:
+        groups = torch.zeros(points.shape[0], dtype=torch.int32)
+    grid.build(wvec(pf), float(H), groups=warr(groups))
     return grid, pf
 
 
-def _run_neighbor_list(grid, xq, xp, exclude_self, slot, capacity, health):
-    nbr = torch.full((xq.shape[0], capacity), BAD_INT, dtype=torch.int32)
-    count = torch.full((xq.shape[0],), BAD_INT, dtype=torch.int32)
-    launch(k_nbr.F64.neighbor_list, xq.shape[0], [
-        grid.id, wvec(xq), wvec(xp), H, exclude_self, slot, warr(nbr), warr(count),
-        warr(health),
+def _run_neighbor_list(grid, xq, xp, exclude_self, slot, capacity, health, sid=None,
+                       live=None):
+    n = xq.shape[0]
+    nbr = torch.full((n, capacity), BAD_INT, dtype=torch.int32)
+    count = torch.full((n,), BAD_INT, dtype=torch.int32)
+    launch(k_nbr.F64.neighbor_list, n, [
+        grid.id, wvec(xq), wvec(xp), SID(n) if sid is None else I32(sid),
+        ONES(n) if live is None else I32(live), H, exclude_self, slot, warr(nbr),
+        warr(count), warr(health),
     ])
     return nbr, count
 
@@ -333,6 +412,50 @@ def test_neighbor_list_overflow(dim):
         assert health.tolist() == expect
 
 
+@DIMS
+def test_neighbor_list_two_scenes(dim):
+    """A grid grouped by scene id gives each scene its own neighbours only, though the
+    two scenes overlap in space; a row not in use (live 0, in group B as the engine puts
+    it) has none and is nobody's; overflows count into their scene's health."""
+    cases = [make_case(dim, 14), make_case(dim, 15, n=30 if dim == 2 else 36)]
+    c, sid = stack(*cases)
+    dead = rows_of(cases, 1).start + 3
+    live = [1] * c.n
+    live[dead] = 0
+    gid = torch.tensor(sid, dtype=torch.int32)
+    gid[dead] = len(cases)
+    bsid = torch.tensor([b for b, cb in enumerate(cases) for _ in range(cb.xb.shape[0])],
+                        dtype=torch.int32)
+    in_use = torch.tensor(live, dtype=torch.bool)
+    same = gid[:, None] == gid[None, :]
+    # the scenes overlap: an ungrouped query would find many pairs across them
+    assert int((ref.brute_neighbors(c.x, c.x, H, exclude_self=True) & ~same).sum()) > c.n
+    HS = k_nbr.HEALTH_SIZE
+    for xp, groups, excl, slot, mask, small in (
+        (c.x, gid, 1, k_nbr.HEALTH_FLUID_OVERFLOW, c.nbr_mask & in_use[None, :], 6),
+        (c.xb, bsid, 0, k_nbr.HEALTH_BOUNDARY_OVERFLOW, c.bnbr_mask, 2),
+    ):
+        mask = mask & in_use[:, None]
+        want = ref.neighbor_sets(mask)
+        grid, _ = _hash_grid(xp, dim, groups)
+        for cap in (int(mask.sum(1).max()) + 2, small):
+            health = torch.zeros(len(cases) * HS, dtype=torch.int32)
+            nbr, count = _run_neighbor_list(grid, c.x, xp, excl, slot, cap, health, sid, live)
+            assert count.tolist() == [min(len(w), cap) for w in want]
+            for i in range(c.n):
+                got = nbr[i, : count[i]].tolist()
+                assert len(set(got)) == len(got) and set(got) <= want[i]
+                if cap > small:
+                    assert set(got) == want[i]
+            expect = [0] * (len(cases) * HS)
+            for b in range(len(cases)):
+                expect[b * HS + slot] = sum(len(want[i]) > cap for i in range(c.n)[
+                    rows_of(cases, b)])
+                if cap == small:
+                    assert 0 < expect[b * HS + slot] < cases[b].n
+            assert health.tolist() == expect
+
+
 # -- density --------------------------------------------------------------------------
 @pytest.mark.parametrize("use_gamma", [0, 1])
 def test_mixture_props(use_gamma):
@@ -340,7 +463,7 @@ def test_mixture_props(use_gamma):
     rho0 = poison(c.n)
     gamma = poison(c.n)
     launch(k_density.F64.mixture_props, c.n,
-           [warr(c.alpha), warr(c.rho_k), use_gamma, warr(rho0), warr(gamma)])
+           [warr(c.alpha), RK(c.rho_k), SID(c.n), I32([use_gamma]), warr(rho0), warr(gamma)])
     r0, g = ref.mixture_props(c.alpha, c.rho_k, bool(use_gamma))
     close(rho0, r0)
     close(gamma, g)
@@ -350,8 +473,8 @@ def test_mixture_props(use_gamma):
 
 def _density_inputs(c, lo, hi, rho_hat_out, health):
     return [wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
-            warr(c.vol_b), c.V0, c.h, c.sigma, V3(lo, c.x.dtype), V3(hi, c.x.dtype),
-            warr(rho_hat_out), warr(health)]
+            warr(c.vol_b), c.V0, c.h, c.sigma, SID(c.n), ONES(c.n), G1(lo, c.x.dtype),
+            G1(hi, c.x.dtype), warr(rho_hat_out), warr(health)]
 
 
 @DIMS
@@ -398,6 +521,14 @@ def test_density_health(dim):
     assert health.tolist() == expect
     # the non-finite particles have no neighbours: their density is the self term
     close(out, ref.density(x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.V0, c.h, c.sigma))
+    # check_positions counts the same particles into the output-position slots
+    health = torch.zeros(k_nbr.HEALTH_SIZE, dtype=torch.int32)
+    launch(k_density.F64.check_positions, c.n, [
+        wvec(x), SID(c.n), ONES(c.n), G1(lo, x.dtype), G1(hi, x.dtype), warr(health)])
+    expect = [0] * k_nbr.HEALTH_SIZE
+    expect[k_nbr.HEALTH_OUT_NONFINITE] = 4
+    expect[k_nbr.HEALTH_OUT_OUTSIDE] = 3
+    assert health.tolist() == expect
 
 
 # -- dfsph ----------------------------------------------------------------------------
@@ -429,10 +560,13 @@ def test_dfsph_factor(dim):
     assert (out[-3:] == 0).all() and (want[:-3] > 0).all()  # no pressure on the isolated
 
 
-def _kappa_inputs(c, v, factor, divergence, kappa_out, err_out):
+def _kappa_inputs(c, v, factor, divergence, kappa_out, err_sum, sid=None, live=None,
+                  active=(1,)):
     return [wvec(c.x), wvec(v), warr(c.nbr), warr(c.count), wvec(c.xb), wvec(c.vb),
             warr(c.bnbr), warr(c.bcount), warr(c.vol_b), warr(c.rho_hat), warr(factor),
-            c.V0, c.h, c.sigma, c.dt, divergence, warr(kappa_out), warr(err_out)]
+            c.V0, c.h, c.sigma, c.dt, divergence, SID(c.n) if sid is None else I32(sid),
+            ONES(c.n) if live is None else I32(live), I32(active), warr(kappa_out),
+            warr(err_sum)]
 
 
 @DIMS
@@ -443,10 +577,17 @@ def test_dfsph_kappa(dim, divergence):
                                          dtype=F64)
     factor = ref.dfsph_factor(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0, c.gamma,
                               c.V0, c.h, c.sigma)
-    kappa, err = poison(c.n), poison(c.n)
+    kappa, err = poison(c.n), err_sums()
     launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, divergence, kappa, err))
     wk, we = ref.dfsph_kappa(c.x, c.v, c.nbr_mask, c.xb, c.vb, c.bnbr_mask, c.vol_b, c.rho_hat,
                              factor, c.V0, c.h, c.sigma, c.dt, divergence)
+    close(kappa, wk)
+    close(err, we.sum()[None])  # the scene's error sum (per-particle errors summed)
+    # per particle too: with every row a scene of its own, err_sum[i] is i's error alone
+    kappa, err = poison(c.n), err_sums(c.n)
+    rows = list(range(c.n))
+    launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, divergence, kappa, err,
+                                                 sid=rows, active=[1] * c.n))
     close(kappa, wk)
     close(err, we)
     # both sides of the max(., 0) occur in this input
@@ -474,17 +615,31 @@ def test_dfsph_wall_term(dim):
 
 
 @DIMS
-def test_dfsph_apply_pressure(dim):
+def _apply_pressure(c, kappa, v, v_out, ksum, sid=None, active=(1,), accumulate=0):
+    launch(k_dfsph.F64.apply_pressure, c.n, [
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
+        warr(kappa), c.V0, c.h, c.sigma, c.dt, SID(c.n) if sid is None else I32(sid),
+        I32(active), accumulate, wvec(v), wvec(v_out), warr(ksum)])
+
+
+@DIMS
+@pytest.mark.parametrize("accumulate", [0, 1])
+def test_dfsph_apply_pressure(dim, accumulate):
     c = make_case(dim, 60)
     kappa = torch.rand(c.n, generator=torch.Generator().manual_seed(6), dtype=F64) * 50.0
     v = poison(c.n, 3)
-    launch(k_dfsph.F64.apply_pressure, c.n, [
-        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
-        warr(kappa), c.V0, c.h, c.sigma, c.dt, wvec(c.v), wvec(v)])
+    # ksum is read and written (+= kappa) with ``accumulate``, untouched without it
+    ksum0 = torch.rand(c.n, generator=torch.Generator().manual_seed(7), dtype=F64)
+    ksum = ksum0.clone() if accumulate else poison(c.n)
+    _apply_pressure(c, kappa, c.v, v, ksum, accumulate=accumulate)
     a = ref.pressure_accel(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0, c.gamma, kappa,
                            c.V0, c.h, c.sigma)
     close(v - c.v, c.dt * a)  # the update itself, tightly
     close(v, c.v + c.dt * a)
+    if accumulate:
+        close(ksum, ksum0 + kappa, 1e-15)
+    else:
+        assert ksum.isnan().all()
 
 
 @DIMS
@@ -504,9 +659,7 @@ def test_dfsph_factor_is_inverse_diagonal(dim, divergence):
     only_i = torch.zeros_like(kappa)
     only_i[i] = kappa[i]
     v = c.v.clone()
-    launch(k_dfsph.F64.apply_pressure, c.n, [
-        wvec(c.x), warr(c.nbr), warr(c.count), wvec(_wall(c)), warr(c.rho0), warr(c.gamma),
-        warr(only_i), c.V0, c.h, c.sigma, c.dt, wvec(v), wvec(v)])
+    _apply_pressure(c, only_i, v, v, poison(c.n))
     # (in place, v_out aliasing v, as the solver's fast path runs it)
     rate0 = ref.density_rate(c.x, c.v, *args, c.V0, c.h, c.sigma)
     rate1 = ref.density_rate(c.x, v, *args, c.V0, c.h, c.sigma)
@@ -529,8 +682,8 @@ def _nonpressure(c, tau, nu_h_cs, use_mixture, out):
     launch(ns(k_forces, dt).nonpressure, c.n, [
         wvec(c.x), wvec(c.v), wvec(c.accel), warr(c.nbr), warr(c.count), wvec(c.xb), wvec(c.vb),
         warr(c.bnbr), warr(c.bcount), warr(c.vol_b), warr(c.rho_hat), warr(c.rho0),
-        warr(c.gamma), wmat(tau), G1(c.gravity, dt), P1(nu_h_cs, dt), c.V0, c.h, c.sigma,
-        c.dt, use_mixture, wvec(out)])
+        warr(c.gamma), wmat(tau), SID(c.n), G1(c.gravity, dt), P1(nu_h_cs, dt),
+        I32([use_mixture]), c.V0, c.h, c.sigma, c.dt, wvec(out)])
 
 
 @DIMS
@@ -570,10 +723,10 @@ def test_advect(dim):
 
 
 # -- mixture --------------------------------------------------------------------------
-def _drift(c, Cm, out):
+def _drift(c, Cm, out, mix=1):
     launch(ns(k_mixture, c.x.dtype).drift_stress, c.n, [
-        warr(c.alpha), wvec(c.accel), warr(c.rho0), warr(c.rho_k), G1(c.gravity, c.x.dtype),
-        P1(Cm, c.x.dtype), wmat(out)])
+        warr(c.alpha), wvec(c.accel), warr(c.rho0), RK(c.rho_k), SID(c.n),
+        G1(c.gravity, c.x.dtype), P1(Cm, c.x.dtype), I32([mix]), wmat(out)])
 
 
 @DIMS
@@ -587,6 +740,10 @@ def test_drift_stress(dim):
     want = ref.drift_stress(c.alpha, c.accel, c.rho0, c.rho_k, c.gravity, Cm)
     close(out, want)
     assert float(want.abs().max()) > 0  # the input really has a stress
+    # a scene without the mixture model (mix 0) has no drift stress
+    out = poison(c.n, 3, 3)
+    _drift(c, Cm, out, mix=0)
+    assert (out == 0).all()
 
 
 def test_drift_velocities_sum_to_zero():
@@ -599,11 +756,11 @@ def test_drift_velocities_sum_to_zero():
     assert float(s.abs().max()) < 1e-12 * float(u.abs().max())
 
 
-def _phase_exchange(c, Cm, Dm, accel_new, out, guard):
+def _phase_exchange(c, Cm, Dm, accel_new, out, guard, mix=1):
     launch(ns(k_mixture, c.x.dtype).phase_exchange, c.n, [
         wvec(c.x), warr(c.alpha), wvec(accel_new), warr(c.nbr), warr(c.count), warr(c.rho_hat),
-        warr(c.rho0), warr(c.rho_k), G1(c.gravity, c.x.dtype), P1(Cm, c.x.dtype),
-        P1(Dm, c.x.dtype), c.V0, c.h, c.sigma, c.dt, warr(out), warr(guard)])
+        warr(c.rho0), RK(c.rho_k), SID(c.n), G1(c.gravity, c.x.dtype), P1(Cm, c.x.dtype),
+        P1(Dm, c.x.dtype), I32([mix]), c.V0, c.h, c.sigma, c.dt, warr(out), warr(guard)])
 
 
 @DIMS
@@ -622,6 +779,11 @@ def test_phase_exchange(dim):
     assert torch.equal(guarded, guarded.T)  # the guard is a property of the pair
     # the kernel counts each guarded pair once from each side (ordered pairs)
     assert int(guard[0]) == int(guarded.sum())
+    # a scene without the mixture model (mix 0) keeps its fractions, guards nothing
+    out = poison(c.n, c.alpha.shape[1])
+    guard.zero_()
+    _phase_exchange(c, Cm, Dm, c.accel, out, guard, mix=0)
+    assert torch.equal(out, c.alpha) and int(guard[0]) == 0
 
 
 def _two_particles(heavy_below):
@@ -738,7 +900,7 @@ def test_float32_chain():
     wf = ref.dfsph_factor(c64.x, c64.nbr_mask, c64.xb, c64.bnbr_mask, c64.vol_b, c64.rho0,
                           c64.gamma, c64.V0, c64.h, c64.sigma)
     close(fac, wf, RTOL32)
-    kap, err = poison(n, dtype=torch.float32), poison(n, dtype=torch.float32)
+    kap, err = poison(n, dtype=torch.float32), err_sums()
     launch(k_dfsph.F32.kappa, n, _kappa_inputs(c32, c32.v, fac, 1, kap, err))
     wk, _ = ref.dfsph_kappa(c64.x, c64.v, c64.nbr_mask, c64.xb, c64.vb, c64.bnbr_mask,
                             c64.vol_b, c64.rho_hat, fac.double(), c64.V0, c64.h, c64.sigma,
@@ -790,3 +952,169 @@ def test_alpha_gradient(dim):
     out = poison(c.n, c.alpha.shape[1], 3)
     _alpha_gradient(c, out)
     close(out, ref.grad_alpha(c.x, c.alpha, c.nbr_mask, c.rho_hat, c.V0, c.h, c.sigma))
+
+
+# -- batched semantics: two scenes in one launch ---------------------------------------
+def _two_cases(dim):
+    """Two scenes of different sizes (same h, V0, dt), overlapping in space."""
+    return [make_case(dim, 200), make_case(dim, 201, n=28 if dim == 2 else 36,
+                                           nb=14 if dim == 2 else 20)]
+
+
+def _solve_inputs(c, seed):
+    """(dfsph factor, IISPH pressure acceleration a_p, advected density, a stiffness)
+    of case ``c``: inputs of the pressure-solve kernels."""
+    g = torch.Generator().manual_seed(seed)
+    factor = ref.dfsph_factor(c.x, c.nbr_mask, c.xb, c.bnbr_mask, c.vol_b, c.rho0, c.gamma,
+                              c.V0, c.h, c.sigma)
+    a_p = 30.0 * torch.randn(c.n, 3, generator=g, dtype=F64)
+    if c.dim == 2:
+        a_p[:, 2] = 0.0
+    rho_adv = 1.0 + 0.01 * torch.randn(c.n, generator=g, dtype=F64)
+    kappa = 50.0 * torch.rand(c.n, generator=g, dtype=F64)
+    return factor, a_p, rho_adv, kappa
+
+
+def _jacobi(c, a_p, rho_adv, factor, kappa_in, omega, kappa_out, err_sum, sid=None,
+            live=None, active=(1,)):
+    launch(k_iisph.F64.jacobi, c.n, [
+        wvec(c.x), warr(c.nbr), warr(c.count), wvec(c.xb), warr(c.bnbr), warr(c.bcount),
+        warr(c.vol_b), wvec(a_p), warr(rho_adv), warr(factor), warr(kappa_in), c.V0, c.h,
+        c.sigma, c.dt, warr(torch.tensor(omega, dtype=F64)),
+        SID(c.n) if sid is None else I32(sid), ONES(c.n) if live is None else I32(live),
+        I32(active), warr(kappa_out), warr(err_sum)])
+
+
+def _jacobi_ref(c, a_p, rho_adv, factor, kappa_in, omega):
+    """(kappa, error) of one iisph.jacobi update (module docstring of
+    torchmix.kernels.iisph): rho_pred = rho_adv + dt^2 [V0 sum_j (a_i - a_j) . grad W_ij
+    + sum_b V_b a_i . grad W_ib], error = max(rho_pred - 1, 0),
+    kappa = max(kappa_in + omega (rho_pred - 1) factor / dt^2, 0) (0 where factor is 0)."""
+    g = ref.cubic_grad(ref.pair_diff(c.x, c.x), c.h, c.sigma)
+    gb = ref.cubic_grad(ref.pair_diff(c.x, c.xb), c.h, c.sigma)
+    fluid = (c.nbr_mask * (ref.pair_diff(a_p, a_p) * g).sum(-1)).sum(1)
+    bound = (c.bnbr_mask * c.vol_b[None, :] * (a_p[:, None, :] * gb).sum(-1)).sum(1)
+    res = rho_adv + c.dt**2 * (c.V0 * fluid + bound) - 1.0
+    kap = (kappa_in + omega * res * factor / c.dt**2).clamp(min=0.0)
+    return torch.where(factor > 0, kap, 0.0), res.clamp(min=0.0)
+
+
+def _tait_ref(rho_hat, rho0, c2):
+    """(kappa, error) of wcsph.tait_kappa: p = max(rho0 c2 / 7 (rho_hat^7 - 1), 0),
+    kappa = p / (rho0 rho_hat)^2, error = max(rho_hat - 1, 0)."""
+    p = (rho0 * c2 / 7.0 * (rho_hat**7 - 1.0)).clamp(min=0.0)
+    return p / (rho0 * rho_hat) ** 2, (rho_hat - 1.0).clamp(min=0.0)
+
+
+@DIMS
+def test_inactive_scene_frozen_two_scenes(dim):
+    """Two stacked scenes, one of them done (active 0): dfsph.kappa gives its rows kappa
+    0 and adds nothing to its error sum, apply_pressure leaves its velocities (and
+    warm-start sums) as they were, iisph.jacobi keeps its kappa; the active scene gets
+    the reference's values. A row not in use (live 0) of the active scene is frozen
+    too (no kappa, no error; jacobi keeps its kappa)."""
+    cases = _two_cases(dim)
+    c, sid = stack(*cases)
+    ins = [_solve_inputs(cb, 210 + b) for b, cb in enumerate(cases)]
+    factor, a_p, rho_adv, kappa_in = (torch.cat(t) for t in zip(*ins, strict=True))
+    for on in (0, 1):
+        off = 1 - on
+        co, ron, roff = cases[on], rows_of(cases, on), rows_of(cases, off)
+        active = [int(b == on) for b in range(2)]
+        # dfsph.kappa
+        for divergence in (0, 1):
+            wk, we = ref.dfsph_kappa(co.x, co.v, co.nbr_mask, co.xb, co.vb, co.bnbr_mask,
+                                     co.vol_b, co.rho_hat, ins[on][0], co.V0, co.h, co.sigma,
+                                     co.dt, divergence)
+            dead = int(torch.argmax(we))
+            assert float(we[dead]) > 0 and (wk > 0).sum() >= 3
+            live = [1] * c.n
+            live[ron.start + dead] = 0
+            kappa, err = poison(c.n), err_sums(2)
+            launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, divergence, kappa,
+                                                         err, sid, live, active))
+            assert (kappa[roff] == 0).all() and float(err[off]) == 0.0
+            wk = wk.clone()
+            wk[dead] = 0.0
+            close(kappa[ron], wk)
+            close(err[on : on + 1], (we.sum() - we[dead])[None])
+        # dfsph.apply_pressure, accumulating the warm-start sums
+        ksum0 = torch.rand(c.n, generator=torch.Generator().manual_seed(220), dtype=F64)
+        v_out, ksum = poison(c.n, 3), ksum0.clone()
+        _apply_pressure(c, kappa_in, c.v, v_out, ksum, sid=sid, active=active, accumulate=1)
+        assert torch.equal(v_out[roff], c.v[roff]) and torch.equal(ksum[roff], ksum0[roff])
+        a = ref.pressure_accel(co.x, co.nbr_mask, co.xb, co.bnbr_mask, co.vol_b, co.rho0,
+                               co.gamma, kappa_in[ron], co.V0, co.h, co.sigma)
+        close(v_out[ron] - co.v, co.dt * a)
+        close(ksum[ron], ksum0[ron] + kappa_in[ron], 1e-15)
+        # iisph.jacobi
+        wk, we = _jacobi_ref(co, a_p[ron], rho_adv[ron], ins[on][0], kappa_in[ron], 0.5)
+        dead = int(torch.argmax(we))
+        assert float(we[dead]) > 0 and (we == 0).any()
+        live = [1] * c.n
+        live[ron.start + dead] = 0
+        kappa, err = poison(c.n), err_sums(2)
+        _jacobi(c, a_p, rho_adv, factor, kappa_in, [0.5, 0.5], kappa, err, sid, live, active)
+        assert torch.equal(kappa[roff], kappa_in[roff]) and float(err[off]) == 0.0
+        assert float(kappa[ron.start + dead]) == float(kappa_in[ron][dead])
+        wk = wk.clone()
+        wk[dead] = kappa_in[ron][dead]
+        assert ((wk - kappa_in[ron]).abs() > 1e-3).sum() >= 3  # the update does act
+        close(kappa[ron], wk)
+        close(err[on : on + 1], (we.sum() - we[dead])[None])
+
+
+@DIMS
+def test_error_sums_per_scene_two_scenes(dim):
+    """Two stacked scenes, both active: each scene's err_sum is its errors alone (the
+    scene launched by itself as B = 1, and the reference's per-particle errors summed)
+    and every row's kappa is the one it gets alone, for dfsph.kappa (both solves),
+    iisph.jacobi and wcsph.tait_kappa; per-scene tables (omega, c2) are read by scene."""
+    cases = _two_cases(dim)
+    c, sid = stack(*cases)
+    ins = [_solve_inputs(cb, 230 + b) for b, cb in enumerate(cases)]
+    factor, a_p, rho_adv, kappa_in = (torch.cat(t) for t in zip(*ins, strict=True))
+    both, live = [1, 1], [1] * c.n
+
+    def check(b, kappa, err, alone_kappa, alone_err, wk, we):
+        """Scene b of the stacked launch against its launch alone and the reference."""
+        r = rows_of(cases, b)
+        assert torch.equal(kappa[r], alone_kappa)  # same rows, same neighbour order
+        close(err[b : b + 1], alone_err, 1e-13)  # (atomics: summation order may differ)
+        close(alone_kappa, wk)
+        close(alone_err, we.sum()[None])
+        assert float(we.sum()) > 0 and float(err[b]) != float(err[1 - b])
+
+    for divergence in (0, 1):
+        kappa, err = poison(c.n), err_sums(2)
+        launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, divergence, kappa, err,
+                                                     sid, live, both))
+        for b, cb in enumerate(cases):
+            k1, e1 = poison(cb.n), err_sums()
+            launch(k_dfsph.F64.kappa, cb.n, _kappa_inputs(cb, cb.v, ins[b][0], divergence,
+                                                          k1, e1))
+            wk, we = ref.dfsph_kappa(cb.x, cb.v, cb.nbr_mask, cb.xb, cb.vb, cb.bnbr_mask,
+                                     cb.vol_b, cb.rho_hat, ins[b][0], cb.V0, cb.h, cb.sigma,
+                                     cb.dt, divergence)
+            check(b, kappa, err, k1, e1, wk, we)
+    omega = [0.5, 0.7]
+    kappa, err = poison(c.n), err_sums(2)
+    _jacobi(c, a_p, rho_adv, factor, kappa_in, omega, kappa, err, sid, live, both)
+    for b, cb in enumerate(cases):
+        f, ap, ra, ki = ins[b]
+        k1, e1 = poison(cb.n), err_sums()
+        _jacobi(cb, ap, ra, f, ki, [omega[b]], k1, e1)
+        check(b, kappa, err, k1, e1, *_jacobi_ref(cb, ap, ra, f, ki, omega[b]))
+    c2 = [400.0, 900.0]
+    kappa, err = poison(c.n), err_sums(2)
+    launch(k_wcsph.F64.tait_kappa, c.n, [warr(c.rho_hat), warr(c.rho0), I32(sid), I32(live),
+                                         warr(torch.tensor(c2, dtype=F64)), warr(kappa),
+                                         warr(err)])
+    for b, cb in enumerate(cases):
+        k1, e1 = poison(cb.n), err_sums()
+        launch(k_wcsph.F64.tait_kappa, cb.n, [warr(cb.rho_hat), warr(cb.rho0), SID(cb.n),
+                                              ONES(cb.n), P1(c2[b], F64), warr(k1),
+                                              warr(e1)])
+        wk, we = _tait_ref(cb.rho_hat, cb.rho0, c2[b])
+        assert (wk == 0).any() and (wk > 0).any()
+        check(b, kappa, err, k1, e1, wk, we)

@@ -57,13 +57,17 @@ from .kernels import solve as k_solve
 from .scene import Scene, cubic_spline_sigma
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
+           "STEP_GRAPHS",
            "emit_rows", "engine_for", "step_frame"]
 
-# The pressure solves as captured Warp graphs: a device-side loop (wp.capture_while) with
-# no host round trip per iteration; same floats as the eager solve (it replays the same
-# launches). TORCHMIX_GRAPHS unset, "auto" or "1": on (CPU and CUDA); "0": never (eager,
-# one host read of the loop flag per Jacobi iteration).
-USE_GRAPHS: bool = os.environ.get("TORCHMIX_GRAPHS", "auto") != "0"
+# Captured graphs: the pressure solves as device-side loops (wp.capture_while) with no
+# host round trip per iteration, and on CUDA the whole step's launches as one graph; same
+# floats as eager (they replay the same launches). TORCHMIX_GRAPHS unset, "auto" or "1":
+# on (CPU: the solves; CUDA: the step); "solve": the solves only; "0": never (eager, one
+# host read of the loop flag per Jacobi iteration).
+_GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
+USE_GRAPHS: bool = _GRAPHS_ENV != "0"
+STEP_GRAPHS: bool = _GRAPHS_ENV not in ("0", "solve")
 
 BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
 """Scene fields every scene of one engine shares (the step's structure and kernels'
@@ -327,9 +331,12 @@ class Engine:
         self.buffer("counts", B, dtype=torch.float64)  # active rows per scene (_set_rows)
         # per solve (0 divergence, 1 density): iterations, final error, 1 if not finite
         self.buffer("stats", 2, 3, B, dtype=torch.float64)
+        self.buffer("kappa_prev", N)  # a warm start's input on the fast path
         self._graphs: dict[Any, Any] = {}
+        self._step_out: dict[Any, tuple] = {}  # what a captured step's launches write
         self._capture_ok = True
         self._capture_stream = None  # CUDA: captures run on a side stream
+        self._capturing = False
         self._body_graph = None  # CUDA: the body motions as a torch CUDA graph
         self._body_capture_ok = True
         self._steps = 0
@@ -403,10 +410,14 @@ class Engine:
                        device=self.wp_device)
 
     def _graphed(self, key: Any, run) -> None:
-        """Run ``run`` (Warp launches on persistent buffers only) as a captured graph,
-        replayed on later calls; eagerly on the first step (it loads the kernels), when
-        graphs are off (``USE_GRAPHS``), or where this Warp / driver cannot capture (CPU
-        captures need a recent Warp, conditional CUDA graph nodes CUDA 12.4)."""
+        """Run ``run`` (launches on persistent buffers only) as a captured graph, replayed
+        on later calls; eagerly on the first step (it loads the kernels), when graphs are
+        off (``USE_GRAPHS``), where this Warp / driver cannot capture (CPU captures need a
+        recent Warp, conditional CUDA graph nodes CUDA 12.4), and inside the capture of
+        an enclosing graph (the CUDA step graph holds the solves' device loops)."""
+        if self._capturing:
+            run()
+            return
         on = USE_GRAPHS
         graph = self._graphs.get(key) if on else None
         if graph is None and on and self._capture_ok and self._steps > 0:
@@ -421,26 +432,41 @@ class Engine:
             wp.capture_launch(graph)
 
     def _capture(self, run):
+        """``run`` captured as a graph (None and a warning if it cannot be). On CUDA the
+        capture runs on a side stream that PyTorch uses too (the legacy default stream
+        cannot be captured), so that the in-place torch ops among the launches (copies,
+        zeroing: nothing allocates) are captured with them; the graph is then launched
+        on PyTorch's current stream, in its order."""
+        torch_side = None
         if self.device.type == "cuda":
-            # the legacy default stream cannot be captured: capture on a side stream (the
-            # graph is then launched on PyTorch's current stream, in its order)
-            side = wp.Stream(self.wp_device)
+            torch_side = torch.cuda.Stream(self.device)
+            torch_side.wait_stream(torch.cuda.current_stream(self.device))
+            side = wp.stream_from_torch(torch_side)
             cap = wp.ScopedCapture(stream=side)
+            scopes = (torch.cuda.stream(torch_side), wp.ScopedStream(side))
         else:
             side, cap = None, wp.ScopedCapture(device=self.wp_device)
+            scopes = ()
         try:
-            with ops.capturing(), cap:
-                self._capture_stream = side
-                run()
+            with contextlib.ExitStack() as stack:
+                for scope in scopes:
+                    stack.enter_context(scope)
+                with ops.capturing(), cap:
+                    self._capture_stream = side
+                    self._capturing = True
+                    run()
+            if torch_side is not None:
+                torch.cuda.current_stream(self.device).wait_stream(torch_side)
             return cap.graph
-        except Exception as exc:  # noqa: BLE001 - any failure: fall back to eager solves
+        except Exception as exc:  # noqa: BLE001 - any failure: fall back to eager launches
             self._capture_ok = False
-            warnings.warn(f"torchmix: cannot capture the pressure solve as a graph on "
-                          f"{self.device} ({type(exc).__name__}: {exc}); it runs with one host "
-                          "check per iteration instead", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"torchmix: cannot capture the step as a graph on {self.device} "
+                          f"({type(exc).__name__}: {exc}); it runs with one host check per "
+                          "pressure iteration instead", RuntimeWarning, stacklevel=3)
             return None
         finally:
             self._capture_stream = None
+            self._capturing = False
 
     def solve(self, c: _Step, key: str, rule: tuple, first, body, graph_key: Any = ()) -> None:
         """A pressure solve iterated per scene until each meets its stopping rule.
@@ -660,7 +686,7 @@ class Engine:
         tabs = (self._tables0 if params is None or params is self.params0
                 else self._param_tables(params))
         scope = contextlib.nullcontext() if grad else torch.no_grad()
-        t, h, sigma, V0, dt = self._t, self.h, self.sigma, self.V0, self.dt
+        t, dt = self._t, self.dt
         with scope, self._stream_scope():
             x = self._pad(c, "x", frame.x)
             v = self._pad(c, "v", frame.v)
@@ -670,53 +696,27 @@ class Engine:
             else:
                 alpha = t["alpha"]
                 alpha.copy_(frame.alpha)
-            t["health"].zero_()
-            t["guard"].zero_()
+            warm = frame.kappa if self.warm else None
+            if warm is not None and not grad:  # (a persistent buffer for the graphs)
+                t["kappa_prev"].copy_(warm)
+                warm = t["kappa_prev"]
             xb, vb = t["xb"], t["vb"]
-            if self.body_scenes:  # moving boundaries: place them at time t, rebuild the grid
+            if self.body_scenes:  # moving boundaries: placed at time t
                 with torch.no_grad():
                     self._bodies(frame.t)
                     t["xbf"].copy_(xb)
-                self.bgrid.build(self._w["xbf"], float(h), groups=self._w["bsid"])
                 if grad:  # saved by this step's ops; the next step must not overwrite them
                     xb, vb = xb.clone(), vb.clone()
-            # 1. neighbours (grouped by scene; indices carry no gradient)
-            nbr, count, bnbr, bcount = self._neighbors(c, x, xb)
-            geo = [x, nbr, count, xb, bnbr, bcount, t["vol_b"]]
-            # 2. mixture properties, density, the walls' term, DFSPH factor
-            rho0, gamma = c.op(self.kd.mixture_props,
-                               [alpha, tabs["rho_k"], t["sid"], t["use_gamma"]],
-                               [c.new("rho0"), c.new("gamma")])
-            rho_hat, _ = c.op(self.kd.density, geo + [
-                V0, h, sigma, t["sid"], c.live, t["lo"], t["hi"],
-            ], [c.new("rho_hat"), t["health"]])
-            (wall,) = c.op(self.kp.wall_term, geo + [rho0, h, sigma], [c.new("wall")])
-            g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
-                     vol_b=t["vol_b"], geo=geo, rho0=rho0, gamma=gamma, rho_hat=rho_hat,
-                     wall=wall, factor=t["factor"], tabs=tabs, alpha=alpha, accel=accel)
-            if self.pressure.needs_factor:
-                (g["factor"],) = c.op(self.kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
-                                      [c.new("factor")])
-            # 3. divergence solve
-            v_div = self.pressure.divergence(c, g, v)
-            # 4. non-pressure accelerations -> predicted velocity
-            tau = self.mixture.stress(c, g)
-            (v_star,) = c.op(self.kf.nonpressure, [
-                x, v_div, accel, nbr, count, xb, vb, bnbr, bcount, t["vol_b"], rho_hat,
-                rho0, gamma, tau, t["sid"], tabs["gravity"], tabs["nu"], t["mix"], V0, h,
-                sigma, dt,
-            ], [c.new("v_star")])
-            # 5. pressure
-            warm = frame.kappa if self.warm else None
-            v_new, kappa_out = self.pressure.density(c, g, v_star, warm)
-            # 6. advect
-            x_new, accel_new = c.op(self.kf.advect, [x, v, v_new, dt],
-                                    [c.new("x_new"), c.new("accel_new")])
-            # 7. phase step
-            alpha_new = self.mixture.exchange(c, g, accel_new)
-            # 8. the output's health and the solves' stats: the step's one host read
-            c.op(self.kd.check_positions, [x_new, t["sid"], c.live, t["lo"], t["hi"]],
-                 [t["health"]])
+            inputs = (x, v, accel, alpha, xb, vb, warm)
+            if (grad or self.device.type != "cuda" or not STEP_GRAPHS
+                    or tabs is not self._tables0):
+                out = self._core(c, tabs, *inputs)
+            else:  # the whole step's launches as one CUDA graph (its solves device loops)
+                key = ("step", warm is not None)
+                self._graphed(key, lambda: self._step_out.__setitem__(
+                    key, self._core(c, tabs, *inputs)))
+                out = self._step_out[key]
+            x_new, v_new, accel_new, alpha_new, kappa_out = out
             st = self._check()
             for key, row in (("divergence", 0), ("density", 1)):
                 c.iterations.setdefault(key, st[row, 0].astype(np.int64).tolist())
@@ -744,6 +744,54 @@ class Engine:
             return Frame(x=self._export(c, x_new), v=self._export(c, v_new), alpha=alpha_new,
                          accel=self._export(c, accel_new), kappa=kappa_out, t=frame.t + dt,
                          active=active, info=info)
+
+    def _core(self, c: _Step, tabs: dict, x, v, accel, alpha, xb, vb, warm) -> tuple:
+        """The step's launches from its inputs (on the fast path: the engine's buffers,
+        so that the whole of it can be one captured graph): neighbours to the output's
+        health. Returns (x_new, v_new, accel_new, alpha_new, kappa) [N, 3] / [N, K] / [N]
+        or None."""
+        t, h, sigma, V0, dt = self._t, self.h, self.sigma, self.V0, self.dt
+        self._w["health"].zero_()
+        self._w["guard"].zero_()
+        if self.body_scenes:
+            self.bgrid.build(self._w["xbf"], float(h), groups=self._w["bsid"])
+        # 1. neighbours (grouped by scene; indices carry no gradient)
+        nbr, count, bnbr, bcount = self._neighbors(c, x, xb)
+        geo = [x, nbr, count, xb, bnbr, bcount, t["vol_b"]]
+        # 2. mixture properties, density, the walls' term, DFSPH factor
+        rho0, gamma = c.op(self.kd.mixture_props,
+                           [alpha, tabs["rho_k"], t["sid"], t["use_gamma"]],
+                           [c.new("rho0"), c.new("gamma")])
+        rho_hat, _ = c.op(self.kd.density, geo + [
+            V0, h, sigma, t["sid"], c.live, t["lo"], t["hi"],
+        ], [c.new("rho_hat"), t["health"]])
+        (wall,) = c.op(self.kp.wall_term, geo + [rho0, h, sigma], [c.new("wall")])
+        g = dict(x=x, nbr=nbr, count=count, xb=xb, vb=vb, bnbr=bnbr, bcount=bcount,
+                 vol_b=t["vol_b"], geo=geo, rho0=rho0, gamma=gamma, rho_hat=rho_hat,
+                 wall=wall, factor=t["factor"], tabs=tabs, alpha=alpha, accel=accel)
+        if self.pressure.needs_factor:
+            (g["factor"],) = c.op(self.kp.factor, geo + [wall, rho0, gamma, V0, h, sigma],
+                                  [c.new("factor")])
+        # 3. divergence solve
+        v_div = self.pressure.divergence(c, g, v)
+        # 4. non-pressure accelerations -> predicted velocity
+        tau = self.mixture.stress(c, g)
+        (v_star,) = c.op(self.kf.nonpressure, [
+            x, v_div, accel, nbr, count, xb, vb, bnbr, bcount, t["vol_b"], rho_hat,
+            rho0, gamma, tau, t["sid"], tabs["gravity"], tabs["nu"], t["mix"], V0, h,
+            sigma, dt,
+        ], [c.new("v_star")])
+        # 5. pressure
+        v_new, kappa_out = self.pressure.density(c, g, v_star, warm)
+        # 6. advect
+        x_new, accel_new = c.op(self.kf.advect, [x, v, v_new, dt],
+                                [c.new("x_new"), c.new("accel_new")])
+        # 7. phase step
+        alpha_new = self.mixture.exchange(c, g, accel_new)
+        # 8. the output's health (read with the solves' stats after the step)
+        c.op(self.kd.check_positions, [x_new, t["sid"], c.live, t["lo"], t["hi"]],
+             [t["health"]])
+        return x_new, v_new, accel_new, alpha_new, kappa_out
 
     def c_pass(self, x, v, accel, alpha, x_new, v_new, accel_new, alpha_new, kappa_out) -> None:
         """Fast path: rows not yet emitted leave the step as they came (in place)."""

@@ -304,10 +304,18 @@ class _KernelFunction(torch.autograd.Function):
                 g = grad_of[k]
                 adj[k] = (torch.zeros(shape, dtype=dtype, device=device) if g is None
                           else g.detach().to(dtype).contiguous().clone())
-        fwd_w = _args(spec, fwd)
+        # fresh forward views (not the cached ones of the engine's buffers), each with
+        # its adjoint as .grad: Warp sends the adjoint of a view taken inside the kernel
+        # (a table's row, rho_k[b]) to the forward array's .grad, not to adj_inputs
+        fwd_w = [wp.from_torch(v.detach().contiguous(), dtype=spec[k][1])
+                 if (spec[k][0] and isinstance(v, torch.Tensor)) else v
+                 for k, v in enumerate(fwd)]
         adj_w = [_view(a, spec[k][1]) if isinstance(a, torch.Tensor)
                  else (None if spec[k][0] else _zero_like_scalar(fwd[k]))
                  for k, a in enumerate(adj)]
+        for k, a in enumerate(adj_w):
+            if isinstance(a, wp.array) and isinstance(fwd_w[k], wp.array):
+                fwd_w[k].grad = a
         stream = warp_stream(device)
         wp.launch(call.kernel, dim=call.dim, inputs=fwd_w, adj_inputs=adj_w, adjoint=True,
                   device=wp.device_from_torch(device) if stream is None else None,
