@@ -24,18 +24,19 @@ def _attrs(i: int) -> dict:
                 domain=json.dumps([[-0.1, -0.1], [1.1, 1.1]]))
 
 
-def _trajectory(rng: np.random.Generator, nf: int, speed: float):
+def _trajectory(rng: np.random.Generator, nf: int, speed: float, frames: int = T):
     x = rng.uniform(0.1, 0.9, (nf, D))
     v = rng.normal(0.0, speed, (nf, D))
     a = rng.dirichlet(np.ones(K), nf)
-    for _ in range(T):
+    for _ in range(frames):
         yield x, v, a
         v = v + 0.01 * rng.normal(0.0, speed, (nf, D))
         x = np.clip(x + 0.005 * v, 0.0, 1.0)
 
 
-def make_dataset(root, counts=None, seed: int = 0) -> dict:
-    """Synthetic dataset in the torchmix format; valid/test move faster than train."""
+def make_dataset(root, counts=None, seed: int = 0, frames: int = T) -> dict:
+    """Synthetic dataset in the torchmix format (``frames`` per trajectory); valid/test
+    move faster than train."""
     counts = counts or {"train": 3, "valid": 2, "test": 1}
     rng = np.random.default_rng(seed)
     index, train_stats, raw = {}, [], {}
@@ -46,9 +47,9 @@ def make_dataset(root, counts=None, seed: int = 0) -> dict:
             speed = 0.1 if split == "train" else 5.0
             attrs = _attrs(i)
             w = tio.TrajectoryWriter(tio.trajectory_path(root, split, i), tio.trajectory_key(i),
-                                     T, nf, WALL, K, attrs)
+                                     frames, nf, WALL, K, attrs)
             xs = []
-            for x, v, a in _trajectory(rng, nf, speed):
+            for x, v, a in _trajectory(rng, nf, speed, frames):
                 w.write_frame(x, v, a)
                 xs.append(x.astype(np.float32))
             w.commit()
@@ -62,7 +63,7 @@ def make_dataset(root, counts=None, seed: int = 0) -> dict:
         tio.join_split(root, split, [e["key"] for e in index[split]])
     meta = build_metadata(case="synthetic", dim=D, dt=0.001, write_every=5,
                           bounds=[[-0.1, 1.1], [-0.1, 1.1]], connectivity_radius=0.03,
-                          sequence_length=T, index=index, train_stats=train_stats,
+                          sequence_length=frames, index=index, train_stats=train_stats,
                           phases={"max": K, "min": K}, provenance={"recipe": "test"})
     tio.write_metadata(root, meta)
     return raw
@@ -262,3 +263,90 @@ def test_atomic_writes_get_the_usual_file_mode(tmp_path):
     atomic_write_text(tmp_path / "a.json", "{}")
     assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o666 & ~mask
     assert 0o666 & ~mask != 0o600  # the check means something under the usual umask
+
+
+def _flip_bytes(path, frame: int, name: str = "position", n: int = 64) -> None:
+    """Invert ``n`` bytes in the middle of frame ``frame``'s chunk of dataset ``name``."""
+    key = path.stem
+    with h5py.File(path, "r") as f:
+        ds = f[key][name]
+        info = ds.id.get_chunk_info_by_coord((frame,) + (0,) * (ds.ndim - 1))
+    assert info.size > 2 * n
+    at = info.byte_offset + info.size // 2 - n // 2
+    with open(path, "r+b") as f:
+        f.seek(at)
+        chunk = f.read(n)
+        f.seek(at)
+        f.write(bytes(b ^ 0xFF for b in chunk))
+
+
+def test_flipped_bytes_in_one_frame_are_detected(tmp_path):
+    """64 bytes inverted inside frame 20 of a trajectory file: every chunk carries a
+    Fletcher-32 checksum, so `validate` (by default) names the file, trajectory and
+    frame, and the loaders raise an error naming the same instead of h5py's (before:
+    validate read frames 0 and T-1 only and passed, the loader gave a raw h5py error or
+    wrong numbers)."""
+    make_dataset(tmp_path, {"train": 2, "valid": 1}, frames=24)
+    path = tio.trajectory_path(tmp_path, "train", 1)
+    with h5py.File(path) as f:
+        assert f["00001/position"].fletcher32 and f["00001/particle_type"].fletcher32
+    _flip_bytes(path, 20)
+    rep = tio.validate(tmp_path)
+    assert not rep.ok
+    hits = [q for q in rep.problems if "frame 20" in q]
+    assert len(hits) == 1 and str(path) in hits[0] and "[00001]" in hits[0], str(rep)
+    assert "position" in hits[0] and "delete it and re-run generation" in hits[0]
+    win = tio.WindowDataset(tmp_path, "train", input_length=6, target_length=1)
+    j = win.windows_per_trajectory + 17  # trajectory 1, frames 17..23
+    with pytest.raises(tio.DatasetFormatError) as e:
+        win[j]
+    msg = str(e.value)
+    assert str(path) in msg and "train/00001" in msg and "frame 20" in msg, msg
+    win[win.windows_per_trajectory + 13]  # frames 13..19 are intact
+    traj = tio.TrajectoryDataset(tmp_path, "train")
+    with pytest.raises(tio.DatasetFormatError, match=r"train/00001, position frame 20"):
+        traj[1]
+    traj[0]
+
+
+@pytest.mark.parametrize("edit,key", [
+    ({"vel_std": [-1.0, 0.5]}, "vel_std"),
+    ({"acc_std": [0.0, 0.0]}, "acc_std"),
+    ({"default_connectivity_radius": -1.0}, "default_connectivity_radius"),
+    ({"sequence_length": T + 20}, "sequence_length"),
+    ({"frame_dt": 0.5}, "frame_dt"),
+], ids=["negative-std", "zero-std", "radius", "sequence-length", "frame-dt"])
+def test_impossible_metadata_values_fail(dataset, edit, key):
+    """metadata.json edited to values that cannot be right fails `validate --full` and
+    the loaders, each message naming the key (before: passed, and were used)."""
+    root, _ = dataset
+    meta = json.loads((root / "metadata.json").read_text())
+    meta.update(edit)
+    (root / "metadata.json").write_text(json.dumps(meta))
+    rep = tio.validate(root, full=True)
+    assert not rep.ok and any(key in q for q in rep.problems), str(rep)
+    with pytest.raises(tio.DatasetFormatError, match=key):
+        ds = tio.WindowDataset(root, "train", input_length=2, target_length=1)
+        ds[len(ds) - 1]
+    with pytest.raises(tio.DatasetFormatError, match=key):
+        tio.TrajectoryDataset(root, "valid")[0]
+
+
+def test_loader_batches_windows(dataset):
+    """PyTorch's default collate cannot batch samples of different particle counts;
+    tio.loader (or the dataset's collate_fn) is the path that works."""
+    root, _ = dataset
+    ds = tio.WindowDataset(root, "train", input_length=3, target_length=1)
+    two = [0, ds.windows_per_trajectory]  # windows of two trajectories
+    assert ds[two[0]]["position"].shape[0] != ds[two[1]]["position"].shape[0]
+    with pytest.raises(RuntimeError):
+        next(iter(torch.utils.data.DataLoader(torch.utils.data.Subset(ds, two), batch_size=2)))
+    dl = tio.loader(ds, batch_size=3, shuffle=True, drop_last=True)
+    assert isinstance(dl, torch.utils.data.DataLoader)
+    b = next(iter(dl))
+    assert b["ptr"].numel() == 4 and b["position"].shape[0] == int(b["ptr"][-1])
+    b2 = next(iter(torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=ds.collate_fn)))
+    assert b2["ptr"].numel() == 3
+    tr = tio.TrajectoryDataset(root, "valid")
+    assert tr.collate_fn is tio.collate_particles
+    assert next(iter(tio.loader(tr, batch_size=2)))["ptr"].numel() == 3

@@ -18,7 +18,9 @@ def main(argv: list[str] | None = None) -> int:
                                    "list every problem; exit status 1 if there is any.")
     v.add_argument("path", help="dataset folder (holds metadata.json, train.h5, ...)")
     v.add_argument("--full", action="store_true",
-                   help="read every frame (default: first and last frame of each dataset)")
+                   help="check the values of every frame (default: every frame is read "
+                        "and its checksums verified; values are checked in the first and "
+                        "last frame)")
     k = sub.add_parser("pack", help="copy a linked split file into one self-contained file",
                        description="Copy <DIR>/<SPLIT>.h5 with all its linked trajectory "
                                    "files into one self-contained HDF5 file.")

@@ -19,6 +19,7 @@ from .format import (
     METADATA_KEYS,
     OPTIONAL_FEATURES,
     PARTICLE_TYPES,
+    SPLITS,
     TRAJECTORY_ATTRS,
     DatasetFormatError,
     get_group,
@@ -38,7 +39,7 @@ class ValidationReport:
     path: str
     problems: list[str] = field(default_factory=list)
     trajectories: int = 0
-    checked_frames: str = "first and last"
+    checked_frames: str = "every frame's checksums, the first and last frame's values"
 
     @property
     def ok(self) -> bool:
@@ -52,8 +53,8 @@ class ValidationReport:
 
     def __str__(self) -> str:
         if self.ok:
-            return (f"{self.path}: OK ({self.trajectories} trajectories, "
-                    f"{self.checked_frames} frames checked)")
+            return (f"{self.path}: OK ({self.trajectories} trajectories; checked "
+                    f"{self.checked_frames})")
         lines = [f"{self.path}: {len(self.problems)} problem(s)"]
         lines += [f"  - {p}" for p in self.problems]
         return "\n".join(lines)
@@ -70,12 +71,16 @@ def validate(path: str | os.PathLike, full: bool = False) -> ValidationReport:
     (``emitted_count``), ``active_count`` (int64 [T], non-decreasing, from
     ``fluid_count - emitted_count`` up to ``fluid_count``), the emitted rows' type -1 and
     that inactive rows are parked (at ``park_position``, velocity and fractions 0) and
-    never fluid. By default only the
-    first and last frame of each dataset are read (which also detects truncated
-    files); ``full=True`` reads every frame.
+    never fluid; the metadata's values (:func:`metadata_problems`). Every frame is read,
+    which verifies its chunks' Fletcher-32 checksums (a damaged frame is reported with
+    its file, trajectory and frame); the values of a frame (finite, fractions, bounds,
+    parking) are checked in the first and last frame only, in every frame with
+    ``full=True``.
     """
     root = Path(path)
-    rep = ValidationReport(str(root), checked_frames="all" if full else "first and last")
+    rep = ValidationReport(str(root))
+    if full:
+        rep.checked_frames = "every frame's checksums and values"
     P = rep.problems
     if not root.is_dir():
         P.append(f"{root} is not a folder")
@@ -102,10 +107,7 @@ def validate(path: str | os.PathLike, full: bool = False) -> ValidationReport:
     if bounds.shape != (D, 2) or np.any(bounds[:, 0] >= bounds[:, 1]):
         P.append(f"{mpath}: bounds must be [[lo, hi]] * dim with lo < hi, got {meta['bounds']}")
         bounds = None
-    for key in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
-        vals = meta[key]
-        if len(vals) != D or not all(_finite(v) for v in vals):
-            P.append(f"{mpath}: {key} must be {D} finite numbers, got {vals}")
+    P += metadata_problems(meta, mpath)
     K_max = meta["phases"].get("max")
     if not isinstance(K_max, int) or not 1 <= K_max <= 8:
         P.append(f"{mpath}: phases.max must be an integer in 1..8, got {K_max!r}")
@@ -139,11 +141,61 @@ def validate(path: str | os.PathLike, full: bool = False) -> ValidationReport:
                          f"{'...' if len(missing) > 10 else ''}, unexpected {extra[:10]}")
             for key in keys:
                 rep.trajectories += 1
-                n_max_seen = max(n_max_seen, _check_group(f, key, D, T, K_max, bounds, full, P))
+                n_max_seen = max(n_max_seen, _check_group(
+                    f, key, D, T, K_max, bounds, full, P,
+                    {k: meta[k] for k in ("dt", "write_every")}))
     if n_max_seen > meta["num_particles_max"]:
         P.append(f"{mpath}: num_particles_max={meta['num_particles_max']} is below the "
                  f"largest trajectory ({n_max_seen} particles)")
     return rep
+
+
+def metadata_problems(meta: dict, mpath: str | os.PathLike) -> list[str]:
+    """Impossible values in ``metadata.json`` (already checked for keys and types): each
+    problem names the key. Statistics: ``vel_*``/``acc_*`` (and ``stats.*``) D finite
+    numbers, standard deviations > 0 (a model divides by them; 0 means an empty or
+    motionless train split); ``dt`` > 0, ``write_every`` >= 1, ``frame_dt`` = ``dt *
+    write_every``; ``default_connectivity_radius`` > 0; ``sequence_length`` >= 1 and
+    LagrangeBench's ``sequence_length_<split>`` equal to it (that it matches the stored
+    frames is checked per trajectory)."""
+    P: list[str] = []
+    D = meta.get("dim")
+    for key in ("vel_mean", "vel_std", "acc_mean", "acc_std"):
+        vals = meta.get(key)
+        if not isinstance(vals, list) or len(vals) != D or not all(_finite(v) for v in vals):
+            P.append(f"{mpath}: {key} must be {D} finite numbers, got {vals}")
+        elif key.endswith("_std") and not all(v > 0 for v in vals):
+            P.append(f"{mpath}: {key} must be > 0 in every component, got {vals} (the "
+                     "train split's statistics; 0 means an empty or motionless train "
+                     "split: regenerate with splits.train >= 1)")
+    for name, st in (meta.get("stats") or {}).items():
+        if not isinstance(st, dict) or "std" not in st:
+            continue
+        std = st["std"]
+        if not isinstance(std, list) or not all(_finite(v) and v > 0 for v in std):
+            P.append(f"{mpath}: stats.{name}.std must be {D} finite numbers > 0, got {std}")
+    dt, we, fdt = meta.get("dt"), meta.get("write_every"), meta.get("frame_dt")
+    if not _finite(dt) or dt <= 0:
+        P.append(f"{mpath}: dt must be a solver step > 0 [s], got {dt!r}")
+    if not isinstance(we, int) or isinstance(we, bool) or we < 1:
+        P.append(f"{mpath}: write_every must be an integer >= 1, got {we!r}")
+    elif _finite(dt) and dt > 0 and (not _finite(fdt)
+                                     or abs(fdt - dt * we) > 1e-9 * max(abs(fdt), dt * we)):
+        P.append(f"{mpath}: frame_dt={fdt!r} must equal dt * write_every = {dt} * {we} "
+                 f"= {dt * we:.6g} s")
+    r = meta.get("default_connectivity_radius")
+    if not _finite(r) or r <= 0:
+        P.append(f"{mpath}: default_connectivity_radius must be > 0 [m], got {r!r}")
+    T = meta.get("sequence_length")
+    if not isinstance(T, int) or isinstance(T, bool) or T < 1:
+        P.append(f"{mpath}: sequence_length must be an integer >= 1, got {T!r}")
+    else:
+        for split in SPLITS:
+            v = meta.get(f"sequence_length_{split}")
+            if v is not None and v != T:
+                P.append(f"{mpath}: sequence_length_{split}={v!r} disagrees with "
+                         f"sequence_length={T}")
+    return P
 
 
 def _tname(typ) -> str:
@@ -157,8 +209,9 @@ def _finite(v) -> bool:
 
 
 def _check_group(f: h5py.File, key: str, D: int, T: int, K_max: int, bounds, full: bool,
-                 P: list[str]) -> int:
+                 P: list[str], meta_steps: dict | None = None) -> int:
     where = f"{f.filename}[{key}]"
+    meta_steps = meta_steps or {}
     try:
         g = get_group(f, key)
     except DatasetFormatError as e:
@@ -174,6 +227,11 @@ def _check_group(f: h5py.File, key: str, D: int, T: int, K_max: int, bounds, ful
     counts = ("fluid_count", "wall_count", "phase_count")
     if any(name not in a or not isinstance(a[name], TRAJECTORY_ATTRS[name]) for name in counts):
         return 0  # shapes cannot be checked without the counts
+    for name in ("dt", "write_every"):
+        if name in a and name in meta_steps and _finite(meta_steps[name]) and not np.isclose(
+                float(a[name]), float(meta_steps[name]), rtol=1e-9, atol=0.0):
+            P.append(f"{where}: attribute {name}={a[name]} disagrees with metadata.json "
+                     f"{name}={meta_steps[name]}")
     nf, nw, K = int(a["fluid_count"]), int(a["wall_count"]), int(a["phase_count"])
     N = nf + nw
     if not 1 <= K <= K_max:
@@ -197,8 +255,12 @@ def _check_group(f: h5py.File, key: str, D: int, T: int, K_max: int, bounds, ful
             continue
         shape = tuple(sym[s] for s in spec["shape"])
         if ds.shape != shape:
+            hint = ""
+            if spec["shape"][0] == "T" and ds.ndim and ds.shape[0] != T:
+                hint = (f"; metadata.json sequence_length={T} but the trajectory stores "
+                        f"{ds.shape[0]} frames")
             P.append(f"{where}: {name} has shape {ds.shape}, expected {list(shape)} "
-                     f"({', '.join(f'{s}={sym[s]}' for s in spec['shape'])})")
+                     f"({', '.join(f'{s}={sym[s]}' for s in spec['shape'])}){hint}")
             continue
         if ds.dtype != np.dtype(spec["dtype"]):
             P.append(f"{where}: {name} has dtype {ds.dtype}, expected {spec['dtype']}")
@@ -243,13 +305,13 @@ def _check_group(f: h5py.File, key: str, D: int, T: int, K_max: int, bounds, ful
             if nb and (np.any(pt[N - nb:] != moving) or np.any(pt[:N - nb] == moving)):
                 P.append(f"{where}: the last body_count={nb} particles must be moving walls "
                          f"(type {moving}) and only those")
-    frames = range(T) if full else sorted({0, T - 1})
-    for t in frames:
+    values_at = set(range(T)) if full else {0, T - 1}
+    for t in range(T):  # every frame is read: its chunks' checksums are verified
         for name in ("position", "velocity", "volume_fraction"):
             if name not in dsets:
                 continue
             arr = _read(dsets[name], t, where, P)
-            if arr is None:
+            if arr is None or t not in values_at:
                 continue
             bad = int((~np.isfinite(arr)).sum())
             if bad:
@@ -337,6 +399,8 @@ def _read(ds: h5py.Dataset, sel, where: str, P: list[str]):
     try:
         return ds[sel]
     except (OSError, RuntimeError, ValueError) as e:
-        P.append(f"{where}: cannot read {ds.name.split('/')[-1]}[{sel}]: {e} "
-                 "(file damaged or truncated; delete it and re-run generation)")
+        what = f"frame {sel}" if isinstance(sel, int) else "data"
+        P.append(f"{where}: {ds.name.split('/')[-1]} {what} cannot be read ({e}): "
+                 f"{ds.file.filename} is damaged or truncated; delete it and re-run "
+                 "generation")
         return None

@@ -11,6 +11,17 @@ index per particle).
     dl = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=True, num_workers=4,
                                      collate_fn=collate_particles)
 
+or, the same in one call, ``loader(ds, batch_size=8, shuffle=True, num_workers=4)``
+(:func:`loader`; every dataset here also has ``collate_fn = collate_particles``).
+PyTorch's default collate cannot batch these samples (their N differ): always pass
+:func:`collate_particles`.
+
+A frame that cannot be read (a damaged file: every chunk carries a Fletcher-32
+checksum) raises :class:`~torchmix.io.DatasetFormatError` naming the file, the
+trajectory and the frame; impossible ``metadata.json`` values (zero standard
+deviations, a radius <= 0, a ``sequence_length`` other than the stored frames, ...)
+raise it when the dataset is opened (:func:`torchmix.io.checks.metadata_problems`).
+
 Trajectories with emitters (growing particle sets, see :mod:`torchmix.io.format`):
 by default (``inactive="drop"``) a sample holds only the fluid rows active at its
 first frame (rows are never removed, so they stay active over the whole sample), all
@@ -35,7 +46,7 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset
 
 from .format import (
     PARTICLE_TYPES,
@@ -54,6 +65,25 @@ PARTICLE_FIELDS = (
 )
 """Keys of a sample whose first dimension is the particle index (concatenated by
 :func:`collate_particles`); every other key is per trajectory and gets stacked."""
+
+
+def collate_particles(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Batch samples with different particle counts, PyG style.
+
+    Per-particle tensors (:data:`PARTICLE_FIELDS`) are concatenated along the particle
+    axis; per-trajectory tensors (``densities`` [1, K], ``Cm`` [1], ...) are concatenated
+    into [B, ...]. Adds ``batch`` [sum N] (sample index of each particle) and ``ptr``
+    [B + 1] (offsets: sample b owns particles ``ptr[b]:ptr[b+1]``).
+    """
+    if not samples:
+        raise ValueError("collate_particles needs at least one sample")
+    out: dict[str, torch.Tensor] = {}
+    for key in samples[0]:
+        out[key] = torch.cat([s[key] for s in samples], 0)
+    counts = torch.tensor([s["position"].shape[0] for s in samples], dtype=torch.int64)
+    out["batch"] = torch.repeat_interleave(torch.arange(len(samples)), counts)
+    out["ptr"] = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
+    return out
 
 
 class _TrajectoryStore:
@@ -82,6 +112,12 @@ class _TrajectoryStore:
             )
         if count == 0:
             raise DatasetFormatError(f"{self.root}: split {split!r} holds no trajectories")
+        from .checks import metadata_problems
+
+        problems = metadata_problems(self.meta, self.root / "metadata.json")
+        if problems:
+            raise DatasetFormatError("; ".join(problems)
+                                     + f"; run `python -m torchmix.io validate {self.root}`")
         self.index = index
         self.T = int(self.meta["sequence_length"])
         self.K = int(self.meta["phases"]["max"])
@@ -107,6 +143,12 @@ class _TrajectoryStore:
             self._groups.move_to_end(key)
             return hit
         g = get_group(self._file, key)
+        stored = g["position"].shape[0] if "position" in g else None
+        if stored != self.T:
+            raise DatasetFormatError(
+                f"{g.file.filename}: trajectory {self.split}/{key} stores {stored} frames but "
+                f"{self.root}/metadata.json sequence_length is {self.T}; run `python -m "
+                f"torchmix.io validate {self.root}`")
         hit = (g, decode_attrs(g.attrs))
         self._groups[key] = hit
         while len(self._groups) > self.max_open:  # an open group keeps its file open
@@ -116,6 +158,29 @@ class _TrajectoryStore:
 
 INACTIVE = ("drop", "keep")
 """What the readers do with rows of growing particle sets that are not active fluid."""
+
+
+def _frames(store: _TrajectoryStore, i: int, g: h5py.Group, name: str, start: int,
+            stop: int, cols: slice | None = None) -> np.ndarray:
+    """``g[name][start:stop, cols]``; a chunk that fails to read (checksum, truncation)
+    is a :class:`DatasetFormatError` naming the file, trajectory and first bad frame."""
+    ds = g[name]
+    sel = (slice(start, stop),) if cols is None else (slice(start, stop), cols)
+    try:
+        return ds[sel]
+    except (OSError, RuntimeError) as e:
+        bad = start
+        for t in range(start, stop):  # which frame
+            try:
+                ds[t]
+            except (OSError, RuntimeError):
+                bad = t
+                break
+        raise DatasetFormatError(
+            f"{g.file.filename}: trajectory {store.split}/{store.index[i]['key']}, {name} "
+            f"frame {bad} cannot be read ({e}): the file is damaged; delete it and re-run "
+            f"generation (`python -m torchmix.io validate {store.root}` lists every damaged "
+            "frame)") from e
 
 
 def _sample(store: _TrajectoryStore, i: int, start: int, stop: int, split_at: int,
@@ -129,7 +194,7 @@ def _sample(store: _TrajectoryStore, i: int, start: int, stop: int, split_at: in
     rows = None  # rows of the sample (None: the first n)
     active = None
     if ne:
-        ac = g["active_count"][start:stop]  # [F]
+        ac = _frames(store, i, g, "active_count", start, stop)  # [F]
         a0 = int(ac[0])
         fluid = np.arange(n) < nf
         if inactive == "drop":
@@ -143,7 +208,7 @@ def _sample(store: _TrajectoryStore, i: int, start: int, stop: int, split_at: in
         active = np.repeat((np.arange(n) < nf)[:, None], stop - start, 1)
     out: dict[str, torch.Tensor] = {}
     for name in fields:
-        arr = g[name][start:stop, :n]  # [F, n, C], only the frames needed
+        arr = _frames(store, i, g, name, start, stop, slice(0, n))  # [F, n, C], frames needed
         if rows is not None:
             arr = arr[:, rows]
         if name == "volume_fraction" and K < store.K:
@@ -196,6 +261,9 @@ class WindowDataset(Dataset):
             that are not active at the window's first frame (see the module docstring;
             ``"keep"`` adds ``active`` [N, H] and ``target_active`` [N, P]).
     """
+
+    collate_fn = staticmethod(collate_particles)
+    """The collate to batch these samples with (:func:`collate_particles`)."""
 
     def __init__(
         self,
@@ -252,6 +320,9 @@ class TrajectoryDataset(Dataset):
     out); ``"keep"`` returns every row with ``active`` [N, T].
     """
 
+    collate_fn = staticmethod(collate_particles)
+    """The collate to batch these samples with (:func:`collate_particles`)."""
+
     def __init__(
         self,
         root: str | os.PathLike,
@@ -287,20 +358,15 @@ def _check_inactive(inactive: str) -> str:
     return inactive
 
 
-def collate_particles(samples: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    """Batch samples with different particle counts, PyG style.
-
-    Per-particle tensors (:data:`PARTICLE_FIELDS`) are concatenated along the particle
-    axis; per-trajectory tensors (``densities`` [1, K], ``Cm`` [1], ...) are concatenated
-    into [B, ...]. Adds ``batch`` [sum N] (sample index of each particle) and ``ptr``
-    [B + 1] (offsets: sample b owns particles ``ptr[b]:ptr[b+1]``).
-    """
-    if not samples:
-        raise ValueError("collate_particles needs at least one sample")
-    out: dict[str, torch.Tensor] = {}
-    for key in samples[0]:
-        out[key] = torch.cat([s[key] for s in samples], 0)
-    counts = torch.tensor([s["position"].shape[0] for s in samples], dtype=torch.int64)
-    out["batch"] = torch.repeat_interleave(torch.arange(len(samples)), counts)
-    out["ptr"] = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
-    return out
+def loader(dataset: Dataset, batch_size: int = 8, shuffle: bool = False, **kwargs: Any
+           ) -> DataLoader:
+    """``torch.utils.data.DataLoader(dataset, ..., collate_fn=collate_particles)``: the
+    loader for :class:`WindowDataset` / :class:`TrajectoryDataset` (PyTorch's default
+    collate cannot stack their samples, whose particle counts differ). ``kwargs`` go
+    to the DataLoader (``num_workers``, ``drop_last``, ...). Each batch is a dict as
+    :func:`collate_particles` returns (particles concatenated, ``batch`` and ``ptr``)."""
+    if "collate_fn" in kwargs:
+        raise TypeError("loader() sets collate_fn=collate_particles; use "
+                        "torch.utils.data.DataLoader directly for another collate")
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle,
+                      collate_fn=collate_particles, **kwargs)

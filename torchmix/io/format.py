@@ -89,6 +89,8 @@ outside h5py (LZF is an h5py filter; plain HDF5 tools need the LZF plugin).
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import os
 import tempfile
@@ -188,6 +190,18 @@ class DatasetFormatError(ValueError):
     which file, what is wrong and how to fix it."""
 
 
+class StorageError(OSError):
+    """Writing a dataset file failed in the operating system (disk full, quota, file size
+    limit, I/O error): ``errno``, ``filename`` and ``strerror`` as in :class:`OSError`.
+    The file was not committed (its temp file is deleted); files committed before it
+    are intact."""
+
+
+NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+"""``errno`` values of a write that failed for lack of space (disk full, disk quota,
+the process's file size limit)."""
+
+
 def trajectory_key(index: int) -> str:
     """Group name of trajectory ``index`` within its split: ``"00000"``, ``"00001"``, ..."""
     return f"{int(index):05d}"
@@ -230,6 +244,95 @@ def _tmp_name(final: Path) -> Path:
     finally:
         os.close(fd)
     return Path(name)
+
+
+class _GuardedFile(io.RawIOBase):
+    """The file under an HDF5 file being written (h5py's ``fileobj`` driver).
+
+    A write the operating system refuses (disk full, ...) is recorded in ``error`` and
+    not passed on to HDF5: HDF5's metadata cache cannot recover from a failed write (the
+    file can then neither be flushed nor closed, and the process crashes with a
+    segmentation fault at exit). Every later write is discarded, so the file closes
+    cleanly; its owner then raises :class:`StorageError` and deletes it.
+    """
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.path = path
+        self.error: OSError | None = None
+        self._f = open(path, "r+b", buffering=0)  # noqa: SIM115 - closed in close()
+
+    def readable(self) -> bool:
+        return True
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        return self._f.seek(pos, whence)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def readinto(self, b) -> int:
+        return self._f.readinto(b)
+
+    def write(self, b) -> int:
+        n = len(memoryview(b).cast("B"))
+        if self.error is None:
+            try:
+                done = 0
+                while done < n:  # a raw write may be short
+                    done += self._f.write(memoryview(b).cast("B")[done:])
+            except OSError as e:
+                self.error = e
+        if self.error is not None:
+            self._f.seek(n, os.SEEK_CUR)  # as if written: HDF5 tracks the position
+        return n
+
+    def truncate(self, size: int | None = None) -> int:
+        if self.error is not None:
+            return self.tell() if size is None else size
+        try:
+            return self._f.truncate(size)
+        except OSError as e:
+            self.error = e
+            return self.tell() if size is None else size
+
+    def flush(self) -> None:
+        pass  # unbuffered
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+        super().close()
+
+    def check(self) -> None:
+        """Raise :class:`StorageError` if a write has failed."""
+        e = self.error
+        if e is not None:
+            why = e.strerror or str(e)
+            if e.errno in NO_SPACE:
+                why += " (out of disk space or over a size limit)"
+            raise StorageError(e.errno or errno.EIO, f"cannot write {self.path}: {why}",
+                               str(self.path))
+
+
+def _create_h5(path: Path, **kw: Any) -> tuple[h5py.File, _GuardedFile]:
+    """A new HDF5 file at ``path`` (which exists, empty) over a :class:`_GuardedFile`;
+    call ``guard.check()`` after writing and after closing the file."""
+    guard = _GuardedFile(path)
+    try:
+        return h5py.File(guard, "w", **kw), guard
+    except BaseException:
+        guard.close()
+        raise
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -345,14 +448,21 @@ first and second position differences per frame [m], [m] and velocity [m/s]."""
 COMPRESSIONS = ("lzf", "gzip", "none")
 
 
+CHECKSUM = {"fletcher32": True}
+"""Every dataset of a trajectory file carries HDF5's Fletcher-32 checksum per chunk (one
+chunk per frame): a damaged frame fails to read (``OSError``) instead of reading as
+wrong numbers. It is a filter built into HDF5 (every HDF5 reader, LagrangeBench's h5py
+included, verifies it) and costs 4 bytes per chunk."""
+
+
 def _compression_kw(compression: str, level: int | None) -> dict:
     if compression == "lzf":
-        return {"compression": "lzf", "shuffle": True}
+        return {"compression": "lzf", "shuffle": True, **CHECKSUM}
     if compression == "gzip":
         return {"compression": "gzip", "compression_opts": 4 if level is None else level,
-                "shuffle": True}
+                "shuffle": True, **CHECKSUM}
     if compression == "none":
-        return {}
+        return dict(CHECKSUM)
     raise DatasetFormatError(
         f"compression={compression!r} is not known; choose one of {', '.join(COMPRESSIONS)}"
     )
@@ -417,7 +527,7 @@ class TrajectoryWriter:
         self.attrs = dict(attrs)
         self.written = 0
         self._tmp = _tmp_name(self.path)
-        self._file = h5py.File(self._tmp, "w", libver="latest")
+        self._file, self._guard = _create_h5(self._tmp, libver="latest")
         self._file.attrs["format"] = FORMAT_NAME
         self._file.attrs["format_version"] = FORMAT_VERSION
         g = self._file.create_group(key)
@@ -435,14 +545,14 @@ class TrajectoryWriter:
             self._park = np.asarray(park_position, np.float32)
             self.attrs["emitted_count"] = self.ne
             self.attrs["park_position"] = np.asarray(park_position, np.float64)
-            self._active = g.create_dataset("active_count", (T,), "int64")
+            self._active = g.create_dataset("active_count", (T,), "int64", **CHECKSUM)
         ptype = np.concatenate([
             np.full(self.nf - self.ne, PARTICLE_TYPES["fluid"], np.int64),
             np.full(self.ne, PARTICLE_TYPES["emitted"], np.int64),
             np.full(self.nw, PARTICLE_TYPES["wall"], np.int64),
             np.full(self.nb, PARTICLE_TYPES["moving_wall"], np.int64),
         ])
-        g.create_dataset("particle_type", data=ptype)
+        g.create_dataset("particle_type", data=ptype, **CHECKSUM)
         self._extra = {
             name: g.create_dataset(name, (T, int(w)), "float32", chunks=(T, int(w)), **kw)
             for name, w in (per_frame or {}).items()
@@ -529,6 +639,13 @@ class TrajectoryWriter:
         self._prev_x = x64
         self._prev_active = n
         self.written += 1
+        self._check_io()
+
+    def _check_io(self) -> None:
+        """Abort and raise :class:`StorageError` if a write to the temp file failed."""
+        if self._guard.error is not None:
+            self.abort()
+            self._guard.check()
 
     def commit(self) -> Path:
         """Finish the file (attributes, flush, fsync) and rename it into place."""
@@ -552,9 +669,12 @@ class TrajectoryWriter:
             elif k in ("densities", "gravity", "park_position"):
                 v = np.asarray(v, np.float64)
             g.attrs[k] = v
+        self._check_io()
         self._file.flush()
         self._file.close()
         self._file = None
+        self._check_io()
+        self._guard.close()
         _fsync_path(self._tmp)
         os.replace(self._tmp, self.path)
         _fsync_dir(self.path.parent)
@@ -568,6 +688,7 @@ class TrajectoryWriter:
             except Exception:  # noqa: BLE001 - best effort on an already broken file
                 pass
             self._file = None
+        self._guard.close()
         self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> TrajectoryWriter:
@@ -597,13 +718,15 @@ def join_split(root: str | os.PathLike, split: str, keys: Iterable[str]) -> Path
     final = root / f"{split}.h5"
     tmp = _tmp_name(final)
     try:
-        with h5py.File(tmp, "w") as f:
+        f, guard = _create_h5(tmp)
+        with guard, f:
             f.attrs["format"] = FORMAT_NAME
             f.attrs["format_version"] = FORMAT_VERSION
             f.attrs["split"] = split
             for key in keys:
                 rel = f"{TRAJECTORY_DIR}/{split}/{key}.h5"
                 f[key] = h5py.ExternalLink(rel, f"/{key}")
+        guard.check()
         _fsync_path(tmp)
         os.replace(tmp, final)
     except BaseException:
@@ -619,11 +742,13 @@ def pack_split(root: str | os.PathLike, split: str, out: str | os.PathLike) -> P
     out = Path(out)
     tmp = _tmp_name(out)
     try:
-        with src, h5py.File(tmp, "w") as dst:
+        dst, guard = _create_h5(tmp)
+        with src, guard, dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
             for key in src:
                 src.copy(src[key], dst, name=key)
+        guard.check()
         os.replace(tmp, out)
     except BaseException:
         tmp.unlink(missing_ok=True)
