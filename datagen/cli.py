@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -14,6 +15,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
+
+from torchmix import io as tio
 
 from . import executors, generator
 from .recipe import RecipeError, load_recipe
@@ -106,6 +109,17 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
+class _LogFileHandler(logging.FileHandler):
+    """The run's log file; if it cannot be written (a full disk) it says so once and
+    stops, instead of printing a traceback per record."""
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 - logging API
+        err = sys.exc_info()[1]
+        log.removeHandler(self)
+        print(f"torchmix generate: cannot write {self.baseFilename} ({err}); "
+              "logging to the terminal only", file=sys.stderr)
+
+
 def _close_logging() -> None:
     for h in list(log.handlers):
         log.removeHandler(h)
@@ -122,7 +136,7 @@ def _setup_logging(out: Path | None, quiet: bool) -> None:
     log.addHandler(err)
     if out is not None:
         (out / generator.LOG_DIR).mkdir(parents=True, exist_ok=True)
-        fh = logging.FileHandler(out / generator.LOG_DIR / "generate.log")
+        fh = _LogFileHandler(out / generator.LOG_DIR / "generate.log")
         fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         log.addHandler(fh)
 
@@ -175,27 +189,60 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+    lock = None
+    try:  # every check before anything is created
         recipe = load_recipe(args.recipe, args.overrides)
         shard, shards = generator.parse_shard(args.shard)
         out = args.out if args.out is not None else Path("data") / recipe.name
         tasks = generator.shard_tasks(generator.plan(recipe), shard, shards)
         if args.dry_run:
             return _dry_run(recipe, tasks)
-        if (out / "metadata.json").exists() and (out / generator.RECIPE_FILE).exists():
-            if generator.load_output_recipe(out).fingerprint == recipe.fingerprint:
-                print(f"{out} is already complete ({recipe.total()} trajectories); "
-                      "nothing to do")
-                return 0
-        generator.preflight(recipe, tasks)
-        generator.prepare_output(out, recipe, overwrite=args.overwrite)
-        _setup_logging(out, args.quiet)
         devices = executors.resolve_devices(args.device)
         workers, args.batch = parallelism(devices, args.workers, args.batch)
+        generator.check_output_folder(out)
+        if generator.complete(out, recipe):
+            print(f"{out} is already complete ({recipe.total()} trajectories); "
+                  "nothing to do")
+            return 0
+        generator.preflight(recipe, tasks)
+        lock = generator.OutputLock(out, shard, shards, whole=args.overwrite)
+        generator.prepare_output(out, recipe, overwrite=args.overwrite)
+        _setup_logging(out, args.quiet)
     except RecipeError as e:
+        if lock is not None:
+            lock.release()
         print(f"torchmix generate: {e}", file=sys.stderr)
         return 2
+    try:
+        return _generate(args, recipe, out, tasks, shard, shards, devices, workers)
+    except OSError as e:  # the disk, not the recipe
+        print(f"torchmix generate: {_io_failure(e, recipe, out)}", file=sys.stderr)
+        return 1
+    finally:
+        lock.release()
 
+
+def _io_failure(e: OSError, recipe, out: Path) -> str:
+    """What a failed write means for the run, and what to do."""
+    import errno
+
+    where = e.filename or out
+    kept = sum(generator.done(out, t) for t in generator.plan(recipe))
+    if e.errno in tio.format.NO_SPACE:
+        what = (f"no space left writing {where} ({os.strerror(e.errno)}); stopped. "
+                f"The {kept} trajectories finished so far are intact (the unfinished ones "
+                "were discarded). Free space (or move --out elsewhere with its contents) "
+                "and re-run the same command to resume")
+    else:
+        what = (f"writing {where} failed ({e.strerror or e}, errno "
+                f"{errno.errorcode.get(e.errno, e.errno)}); stopped. The {kept} trajectories "
+                "finished so far are intact; fix the cause and re-run the same command to "
+                "resume")
+    return what
+
+
+def _generate(args, recipe, out: Path, tasks: list, shard: int, shards: int,
+              devices: list[str], workers: int) -> int:
     already = sum(generator.done(out, t) for t in tasks)
     log.info("%s: %d trajectories in shard %d/%d, %d already done; %s, batch %d, on %s",
              out, len(tasks), shard, shards, already,

@@ -7,11 +7,13 @@ them can be killed and re-run; finished trajectories are skipped.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -69,7 +71,36 @@ def resolve_devices(spec: str) -> list[str]:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(devices: Any, recipe_dict: dict, source: str) -> None:
+PARENT_POLL_S = 1.0
+"""How often a worker checks that its parent lives (where the kernel cannot tell it)."""
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this worker process when ``parent`` (the process that started it) dies, also
+    by SIGKILL, which gives the parent no chance to stop its workers: otherwise they
+    finish their trajectory, then wait forever to hand it over. Linux: the kernel sends
+    SIGKILL on the parent's death (``prctl(PR_SET_PDEATHSIG)``); everywhere, a daemon
+    thread exits when the parent pid changes (reparented), within PARENT_POLL_S. A
+    killed worker leaves only a temp file, which the resumed run deletes."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # no libc prctl: the thread below suffices
+            pass
+    if os.getppid() != parent:  # died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def _init_worker(devices: Any, recipe_dict: dict, source: str, parent: int) -> None:
+    _die_with_parent(parent)
     # Ctrl-C reaches the whole process group: the main process alone handles it (and
     # stops the workers, _stop_pool), instead of every worker raising mid-step
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -157,7 +188,7 @@ def run_local(recipe: Recipe, out: Path, tasks: list[Task], devices: list[str], 
     for w in range(workers):
         queue.put(devices[w % len(devices)])
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                               initargs=(queue, recipe.to_dict(), recipe.source))
+                               initargs=(queue, recipe.to_dict(), recipe.source, os.getpid()))
     try:
         if batch > 1:
             pending = {pool.submit(_run_group_in_worker, str(out),

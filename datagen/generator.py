@@ -114,6 +114,119 @@ def preflight(recipe: Recipe, tasks: list[Task], limit: int = 64) -> None:
 # ---------------------------------------------------------------------------------
 # the output folder
 # ---------------------------------------------------------------------------------
+CARD_MARK = "- recipe fingerprint: `"
+"""A line of every card :func:`write_card` writes: a README.md without it is the user's."""
+LOCK_FILE = ".torchmix-generate.lock"
+
+
+def is_card(path: Path) -> bool:
+    """Whether ``path`` is a dataset card written by this generator (not a user's file)."""
+    try:
+        return CARD_MARK in path.read_text(errors="replace")
+    except OSError:
+        return False
+
+
+def check_output_folder(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, or a folder with files of the user's that the
+    generator would overwrite (:class:`RecipeError`); creates nothing."""
+    if out.exists() and not out.is_dir():
+        raise RecipeError(f"--out {out} exists and is not a folder; name a folder (it is "
+                          "created if missing)")
+    if not out.is_dir():
+        return
+    readme = out / "README.md"
+    if readme.exists() and not is_card(readme):
+        raise RecipeError(
+            f"--out {out} holds {readme}, which is not a dataset card written by torchmix "
+            "generate; the generator writes the dataset's card there: move the file or "
+            "use another --out")
+    if not (out / RECIPE_FILE).exists():
+        ours = [n for n in ("metadata.json", *(f"{s}.h5" for s in tio.SPLITS),
+                            tio.format.TRAJECTORY_DIR) if (out / n).exists()]
+        if ours:
+            raise RecipeError(
+                f"--out {out} holds {', '.join(ours)} but no {RECIPE_FILE}: files not made "
+                "by torchmix generate, which it would overwrite; use another --out")
+
+
+class OutputLock:
+    """Who is writing a dataset folder: ``flock`` locks on files in it, held until
+    :meth:`release` (or the process ends, even by SIGKILL).
+
+    A run of the whole recipe (``--shard 0/1``) or with ``--overwrite`` holds the
+    folder's lock (``.torchmix-generate.lock``) exclusively; a shard run holds it shared
+    and its shard's own lock exclusively, so the shards of one recipe run side by side
+    but no two runs write the same trajectories (the second would delete the first's
+    temp files). A refused run gets a :class:`RecipeError` naming the other run's pid.
+    """
+
+    def __init__(self, out: Path, shard: int = 0, shards: int = 1, whole: bool = False
+                 ) -> None:
+        import fcntl
+
+        self.out = out
+        self._fds: list[int] = []
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            exclusive = shards == 1 or whole
+            self._take(out / LOCK_FILE, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH,
+                       write_pid=exclusive)
+            if not exclusive:
+                self._take(out / f".torchmix-generate-shard-{shard}-of-{shards}.lock",
+                           fcntl.LOCK_EX, write_pid=True)
+        except OSError as e:
+            self.release()
+            raise RecipeError(f"--out {out}: cannot write there ({e.strerror or e}); "
+                              "choose a writable folder") from e
+        except BaseException:
+            self.release()
+            raise
+
+    def _take(self, path: Path, mode: int, write_pid: bool) -> None:
+        import fcntl
+
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise RecipeError(
+                f"--out {self.out}: another torchmix generate ({self._holders()}) is "
+                "writing this folder; wait for it to finish (then re-run to resume or "
+                "check), or use another --out") from None
+        self._fds.append(fd)
+        if write_pid:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+
+    def _holders(self) -> str:
+        pids = []
+        for p in sorted(self.out.glob(".torchmix-generate*.lock")):
+            with contextlib.suppress(OSError, ValueError):
+                text = p.read_text().strip()
+                if text and int(text) != os.getpid():
+                    pids.append(f"pid {int(text)}")
+        return ", ".join(dict.fromkeys(pids)) or "pid unknown"
+
+    def release(self) -> None:
+        for fd in self._fds:
+            os.close(fd)  # closing drops the flock
+        self._fds = []
+
+
+def complete(out: Path, recipe: Recipe) -> bool:
+    """Whether ``out`` holds this recipe's finished dataset: ``metadata.json``, the same
+    recipe fingerprint, and every trajectory file."""
+    if not ((out / "metadata.json").exists() and (out / RECIPE_FILE).exists()):
+        return False
+    try:
+        same = load_output_recipe(out).fingerprint == recipe.fingerprint
+    except (OSError, ValueError, KeyError, RecipeError):
+        return False
+    return same and not missing(recipe, out)
+
+
 def prepare_output(out: Path, recipe: Recipe, overwrite: bool = False) -> None:
     """Create ``out`` or check that it holds (part of) the same recipe's dataset."""
     out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +242,12 @@ def prepare_output(out: Path, recipe: Recipe, overwrite: bool = False) -> None:
                     "to delete it"
                 )
             _clear(out)
+    elif (out / "metadata.json").exists() and missing(recipe, out):
+        # finished once, then trajectories were deleted (e.g. a damaged file, as
+        # validate advises): not complete any more until they are regenerated
+        log.warning("%s: %d trajectories are missing; regenerating them",
+                    out, len(missing(recipe, out)))
+        (out / "metadata.json").unlink()
     if not rp.exists():
         doc = {"fingerprint": recipe.fingerprint, "source": recipe.source,
                "recipe": recipe.to_dict(),
@@ -141,8 +260,10 @@ def prepare_output(out: Path, recipe: Recipe, overwrite: bool = False) -> None:
 def _clear(out: Path) -> None:
     import shutil
 
-    for name in ("metadata.json", *(f"{s}.h5" for s in tio.SPLITS), RECIPE_FILE, "README.md"):
+    for name in ("metadata.json", *(f"{s}.h5" for s in tio.SPLITS), RECIPE_FILE):
         (out / name).unlink(missing_ok=True)
+    if is_card(out / "README.md"):  # never a user's README
+        (out / "README.md").unlink()
     for name in (tio.format.TRAJECTORY_DIR, "previews", LOG_DIR):
         shutil.rmtree(out / name, ignore_errors=True)
 
@@ -680,6 +801,11 @@ def write_card(recipe: Recipe, out: Path, meta: dict, previews: list[Path]) -> P
             lines.append(f"![{p.stem}](previews/{p.name})")
         lines.append("")
     path = out / "README.md"
+    if path.exists() and not is_card(path):  # the user's file, added during the run
+        alt = out / "DATASET_CARD.md"
+        log.warning("%s is not a dataset card written by torchmix generate: left as it is; "
+                    "the card is %s", path, alt)
+        path = alt
     tio.atomic_write_text(path, card + "\n".join(lines))
     return path
 

@@ -263,6 +263,10 @@ def check_recipe(raw: Mapping[str, Any], source: str = "<memory>") -> Recipe:
         sections[sec] = out
     if sections["splits"] and sum(sections["splits"].values()) == 0:
         errors.append("[splits] needs at least one trajectory, e.g. train = 8")
+    elif sections["splits"] and sections["splits"].get("train") == 0:
+        errors.append("[splits] train = 0: the dataset's statistics (vel_std, acc_std, ... "
+                      "in metadata.json, what a model normalises with) are computed on "
+                      "the train split, so it needs at least one trajectory, e.g. train = 8")
     dim = sections["simulation"].get("dim")
     fams = raw.get("families", {})
     families: dict[str, dict] = {}

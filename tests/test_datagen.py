@@ -266,17 +266,18 @@ def test_resume_after_sigkill_matches_uninterrupted(tmp_path):
     assert_same(dataset_content(out), dataset_content(full))
 
 
-@pytest.mark.parametrize("sig,train", [(signal.SIGINT, 24), (signal.SIGTERM, 8)],
+@pytest.mark.parametrize("sig,train", [(signal.SIGINT, 8), (signal.SIGTERM, 8)],
                          ids=["ctrl-c", "sigterm"])
 def test_interrupt_stops_the_workers_at_once_and_resumes(tmp_path, sig, train):
     """Ctrl-C (SIGINT to the process group) or SIGTERM to the main process (`kill`, a
-    scheduler) on a run with worker processes ends it within seconds: queued tasks
-    cancelled, workers terminated, their temp files removed. Before, Ctrl-C let the pool
-    run every queued trajectory (~15 s more here; on a GPU, batches of 64 scenes ran on
-    for minutes) and SIGTERM left the workers running. The same command resumes
-    (resume == uninterrupted: test_resume_after_sigkill_matches_uninterrupted)."""
-    out, _ = kill_then_resume(tmp_path, train, "--workers", "2", sig=sig, frames=61,
-                              within=6.0, uninterrupted=False)
+    scheduler) on a run with worker processes ends it at once: queued tasks cancelled
+    (no trajectory started after the signal is committed), workers terminated, their
+    temp files removed, exit code 130. Before, Ctrl-C let the pool run every queued
+    trajectory (on a GPU, batches of 64 scenes ran on for minutes) and SIGTERM left the
+    workers running. The same command resumes (resume == uninterrupted:
+    test_resume_after_sigkill_matches_uninterrupted)."""
+    out, _ = kill_then_resume(tmp_path, train, "--workers", "2", sig=sig, frames=31,
+                              uninterrupted=False)
     assert tio.validate(out).ok
     assert tio.load_metadata(out)["num_trajs_train"] == train
 
