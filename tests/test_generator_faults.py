@@ -97,6 +97,31 @@ def test_second_generator_into_the_same_folder_is_refused(tmp_path, capsys):
     assert gen(out, "--set", "splits.train=4", "--set", "simulation.frames=21") == 0  # free
 
 
+def test_shards_run_side_by_side_but_each_once(tmp_path, capsys):
+    """The lock lets the shards of one recipe run at once into one folder (scheduler job
+    arrays do), but not the same shard twice, nor the whole recipe beside a shard."""
+    out = tmp_path / "ds"
+    sets = ["--set", "splits.train=4", "--set", "simulation.frames=21"]
+    first = subprocess.Popen(gen_cmd(out, *sets, "--shard", "0/2"), cwd=REPO, env=ENV,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    try:
+        freeze_when(first, out / "trajectories" / "train", 1)
+        for shard in ("0/2", "0/1"):
+            assert gen(out, *sets, "--shard", shard) == 2
+            assert f"pid {first.pid}" in capsys.readouterr().err
+        assert gen(out, *sets, "--shard", "1/2") == 0
+        assert "not complete" in capsys.readouterr().out
+        os.killpg(first.pid, signal.SIGCONT)
+        _, ferr = first.communicate(timeout=600)
+        assert first.returncode == 0, ferr
+    finally:
+        if first.poll() is None:
+            os.killpg(first.pid, signal.SIGKILL)
+            first.wait()
+    assert tio.validate(out).ok  # the last shard to finish finalised it
+
+
 def test_user_readme_in_out_is_not_overwritten(tmp_path, capsys):
     out = tmp_path / "ds"
     out.mkdir()

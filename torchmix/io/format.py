@@ -85,6 +85,22 @@ and far faster than the solver produces frames). Float positions barely compress
 gzip saves only ~7 % more than LZF while reading 1.5-2x slower in DataLoader workers:
 LZF is the default; ``compression = "gzip"`` in a recipe is there for archives read
 outside h5py (LZF is an h5py filter; plain HDF5 tools need the LZF plugin).
+
+Integrity: every dataset of a trajectory file also carries HDF5's Fletcher-32 checksum
+filter (:data:`CHECKSUM`; one checksum per chunk, i.e. per frame; built into HDF5, so
+LagrangeBench's h5py and every HDF5 tool read these files as before and verify it). A
+damaged frame then fails to read instead of reading as wrong numbers: ``python -m
+torchmix.io validate DIR`` reads every frame and names the file, trajectory and frame;
+the readers raise :class:`DatasetFormatError` naming the same.
+
+Reproducibility: the same recipe gives the same arrays, bit for bit, whatever the
+workers, batching or order. With ``compression = "gzip"`` or ``"none"`` the files are
+byte-identical too; with LZF the compressed bytes (hence file sizes and checksums of
+whole files) may differ between runs: the liblzf bundled with h5py is built with
+``INIT_HTAB = 0`` (its hash table is left uninitialised, which liblzf documents as making
+the output non-repeatable), so its output depends on what the process did before. No
+HDF5 object timestamps are involved (h5py does not store dataset creation times by
+default). Compare datasets by their arrays, or use gzip where bytes must match.
 """
 
 from __future__ import annotations
