@@ -6,6 +6,7 @@ Also ``python -m datagen RECIPE --out DIR``. Run ``--help`` for the options.
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import signal
@@ -215,17 +216,21 @@ def _main(argv: list[str] | None) -> int:
         return 2
     try:
         return _generate(args, recipe, out, tasks, shard, shards, devices, workers)
-    except OSError as e:  # the disk, not the recipe
+    except OSError as e:
+        if not (isinstance(e, tio.StorageError) or e.errno in WRITE_FAILURES):
+            raise
         print(f"torchmix generate: {_io_failure(e, recipe, out)}", file=sys.stderr)
         return 1
     finally:
         lock.release()
 
 
+WRITE_FAILURES = tio.format.NO_SPACE | {errno.EIO, errno.EROFS}
+"""``errno`` values of a failed write that end a run with a message, not a traceback."""
+
+
 def _io_failure(e: OSError, recipe, out: Path) -> str:
     """What a failed write means for the run, and what to do."""
-    import errno
-
     where = e.filename or out
     kept = sum(generator.done(out, t) for t in generator.plan(recipe))
     if e.errno in tio.format.NO_SPACE:

@@ -66,59 +66,88 @@ def test_sigkill_of_the_parent_ends_its_workers_and_resumes(tmp_path):
     assert_same(dataset_content(out), dataset_content(full))
 
 
+_CHILD = """import sys, time
+from datagen import executors
+sys.platform = "elsewhere"  # no prctl: the parent-pid watchdog alone
+executors._die_with_parent(int(sys.argv[1]))
+print("ready", flush=True)
+time.sleep(600)
+"""
+_PARENT = """import os, subprocess, sys, time
+c = subprocess.Popen([sys.executable, "-c", sys.argv[1], str(os.getpid())],
+                     stdout=subprocess.PIPE, text=True)
+assert c.stdout.readline().strip() == "ready"
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+def test_worker_watchdog_alone_ends_a_worker_of_a_killed_parent():
+    """Where the kernel cannot signal a parent's death (no PR_SET_PDEATHSIG), the
+    worker's watchdog thread notices it is reparented and exits."""
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _CHILD], cwd=REPO, env=ENV,
+                              stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert parent.stdout.readline().strip() == "ready"
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=60)
+        wait_group_gone(parent.pid, deadline=60)
+    finally:
+        if parent.poll() is None:
+            os.killpg(parent.pid, signal.SIGKILL)
+
+
 # ---------------------------------------------------------------------------------
 # the output folder
 # ---------------------------------------------------------------------------------
+@contextlib.contextmanager
+def frozen_run(out: Path, *args: str):
+    """A generator subprocess into ``out``, frozen (SIGSTOP) once it has committed a
+    trajectory (so it holds its locks and has work left); on leaving, it continues and
+    must finish with exit code 0."""
+    proc = subprocess.Popen(gen_cmd(out, *args), cwd=REPO, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        freeze_when(proc, out / "trajectories" / "train", 1)
+        yield proc
+        os.killpg(proc.pid, signal.SIGCONT)
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+LONGER = ("--set", "splits.train=4", "--set", "simulation.frames=21")
+
+
 def test_second_generator_into_the_same_folder_is_refused(tmp_path, capsys):
     """A second run into a folder a run is writing is refused (lock file, flock), naming
     the first run's pid; the first finishes unharmed (before: the second deleted the
     first's temp files and the first died with a traceback)."""
     out = tmp_path / "ds"
-    first = subprocess.Popen(gen_cmd(out, "--set", "splits.train=4", "--set",
-                                     "simulation.frames=21"),
-                             cwd=REPO, env=ENV, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        freeze_when(first, out / "trajectories" / "train", 1)  # it holds the lock
+    with frozen_run(out, *LONGER) as first:
         temps_before = sorted(p.name for p in out.rglob(f"*{tio.format.TMP_MARK}*"))
-        assert cli.main(["quickstart", "--out", str(out), "--device", "cpu", "-q", *SMALL,
-                         "--set", "splits.train=4", "--set", "simulation.frames=21"]) == 2
+        assert gen(out, *LONGER) == 2
         err = capsys.readouterr().err
         assert f"pid {first.pid}" in err and "another" in err, err
         assert sorted(p.name for p in out.rglob(f"*{tio.format.TMP_MARK}*")) == temps_before
-        os.killpg(first.pid, signal.SIGCONT)
-        _, ferr = first.communicate(timeout=600)
-        assert first.returncode == 0, ferr
-    finally:
-        if first.poll() is None:
-            os.killpg(first.pid, signal.SIGKILL)
-            first.wait()
     assert tio.validate(out).ok
-    assert gen(out, "--set", "splits.train=4", "--set", "simulation.frames=21") == 0  # free
+    assert gen(out, *LONGER) == 0  # the lock is free again
 
 
 def test_shards_run_side_by_side_but_each_once(tmp_path, capsys):
     """The lock lets the shards of one recipe run at once into one folder (scheduler job
     arrays do), but not the same shard twice, nor the whole recipe beside a shard."""
     out = tmp_path / "ds"
-    sets = ["--set", "splits.train=4", "--set", "simulation.frames=21"]
-    first = subprocess.Popen(gen_cmd(out, *sets, "--shard", "0/2"), cwd=REPO, env=ENV,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                             start_new_session=True)
-    try:
-        freeze_when(first, out / "trajectories" / "train", 1)
+    with frozen_run(out, *LONGER, "--shard", "0/2") as first:
         for shard in ("0/2", "0/1"):
-            assert gen(out, *sets, "--shard", shard) == 2
+            assert gen(out, *LONGER, "--shard", shard) == 2
             assert f"pid {first.pid}" in capsys.readouterr().err
-        assert gen(out, *sets, "--shard", "1/2") == 0
+        assert gen(out, *LONGER, "--shard", "1/2") == 0
         assert "not complete" in capsys.readouterr().out
-        os.killpg(first.pid, signal.SIGCONT)
-        _, ferr = first.communicate(timeout=600)
-        assert first.returncode == 0, ferr
-    finally:
-        if first.poll() is None:
-            os.killpg(first.pid, signal.SIGKILL)
-            first.wait()
     assert tio.validate(out).ok  # the last shard to finish finalised it
 
 
