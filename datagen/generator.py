@@ -794,7 +794,12 @@ def write_card(recipe: Recipe, out: Path, meta: dict, previews: list[Path]) -> P
              f"(frame dt {meta['frame_dt']:.4g} s = {meta['write_every']} x {meta['dt']:.4g} s)",
              f"- particles per trajectory: up to {meta['num_particles_max']}",
              f"- recipe fingerprint: `{recipe.fingerprint[:16]}`",
-             f"- format: {meta['format']} {meta['format_version']}", ""]
+             f"- format: {meta['format']} {meta['format_version']}; check it with "
+             "`python -m torchmix.io validate DIR`",
+             "- load: `torchmix.io.loader(torchmix.io.WindowDataset(DIR, \"train\"), "
+             "batch_size=8, shuffle=True)` (a DataLoader with `collate_fn=collate_particles`: "
+             "PyTorch's default collate cannot batch samples of different particle counts)",
+             ""]
     if previews:
         lines += ["## Previews (first and last frame)", ""]
         for p in previews:

@@ -241,27 +241,50 @@ def test_deleting_a_truncated_trajectory_and_rerunning_repairs_it(tmp_path, caps
     assert_same(before, dataset_content(out))
 
 
+def _file_size_limit(limit: int):
+    """preexec_fn: files of the child may not exceed ``limit`` bytes (writes beyond fail
+    with EFBIG, as a full disk fails them with ENOSPC)."""
+    import resource
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG, not death by SIGXFSZ
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
 def test_out_of_disk_space_is_clear_and_resumable(tmp_path):
-    """A disk that fills up mid-run (a real tmpfs of 700 kB): the run stops with a clear
+    """A disk that fills up mid-run (as root a real tmpfs of 700 kB; otherwise a file size
+    limit, RLIMIT_FSIZE, fails the writes the same way; TORCHMIX_TEST_ENOSPC=rlimit
+    picks that as root too): the run stops with a clear
     message saying what happened and how to resume (no traceback, no segmentation
     fault: HDF5 cannot close a file whose write failed), every trajectory committed
     before is intact; with space again the same command completes the dataset."""
     sets = ("--set", "splits.train=6", "--set", "splits.valid=0",
             "--set", "simulation.frames=41")
-    with tmpfs(tmp_path / "small", "700k") as disk:
+    real_disk = os.geteuid() == 0 and os.environ.get("TORCHMIX_TEST_ENOSPC") != "rlimit"
+    if real_disk:
+        ctx = tmpfs(tmp_path / "small", "700k")
+        pre = None
+    else:
+        (tmp_path / "small").mkdir()
+        ctx = contextlib.nullcontext(tmp_path / "small")
+        pre = _file_size_limit(150_000)  # below one trajectory file (~250 kB)
+    with ctx as disk:
         out = disk / "ds"
         r = subprocess.run(gen_cmd(out, *sets), cwd=REPO, env=ENV, capture_output=True,
-                           text=True, timeout=600)
+                           text=True, timeout=600, preexec_fn=pre)
         assert r.returncode == 1, (r.returncode, r.stderr[-2000:])
         assert "Traceback" not in r.stderr, r.stderr[-2000:]
         assert "no space left" in r.stderr.lower() and "re-run the same command" in r.stderr
         done = committed(out / "trajectories" / "train")
-        assert 1 <= len(done) < 6, r.stderr
+        assert (1 if real_disk else 0) <= len(done) < 6, r.stderr
         assert not list(out.rglob(f"*{tio.format.TMP_MARK}*"))
         for p in done:
             with h5py.File(p) as f:
                 assert np.isfinite(f[p.stem]["position"][:]).all()
-        subprocess.run(["mount", "-o", "remount,size=8m", str(disk)], check=True)
+        if real_disk:
+            subprocess.run(["mount", "-o", "remount,size=8m", str(disk)], check=True)
         r = subprocess.run(gen_cmd(out, *sets), cwd=REPO, env=ENV, capture_output=True,
                            text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-2000:]
