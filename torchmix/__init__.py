@@ -7,10 +7,58 @@
         state = tm.step(state)
 """
 
-from . import scenes
-from .scene import MIXTURES, SOLVERS, Boundary, Scene, SceneError
-from .solver import SimulationError, Simulator, rollout, step
-from .state import State, StateError
+import contextlib as _contextlib
+import os as _os
+import sys as _sys
+
+
+@_contextlib.contextmanager
+def _without_cuda_driver_warning():
+    """Drop Warp's "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver" line,
+    printed by its native ``wp.init()`` on machines without a CUDA driver (CPU-only: there
+    is nothing to warn about). Where the driver loads nothing is redirected; otherwise
+    everything else written to stderr meanwhile is passed through unchanged."""
+    import ctypes
+    import tempfile
+
+    names = ("nvcuda.dll",) if _sys.platform == "win32" else ("libcuda.so.1", "libcuda.so")
+    for name in names:
+        try:
+            ctypes.CDLL(name)
+        except OSError:
+            continue
+        yield  # a driver: Warp's own messages, untouched
+        return
+    _sys.stderr.flush()
+    try:
+        saved = _os.dup(2)
+    except OSError:  # no usable stderr descriptor
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        _os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            _sys.stderr.flush()
+            _os.dup2(saved, 2)
+            _os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+            kept = [ln for ln in text.splitlines(keepends=True)
+                    if "Could not find or load the NVIDIA CUDA driver" not in ln]
+            if kept:
+                _sys.stderr.write("".join(kept))
+                _sys.stderr.flush()
+
+
+with _without_cuda_driver_warning():
+    from . import kernels as _kernels  # noqa: F401 - runs wp.init()
+
+from . import scenes  # noqa: E402 - after Warp's initialisation
+from .scene import MIXTURES, SOLVERS, Boundary, Scene, SceneError  # noqa: E402
+from .solver import SimulationError, Simulator, rollout, step  # noqa: E402
+from .state import State, StateError  # noqa: E402
 
 __version__ = "0.1.0"
 
