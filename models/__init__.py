@@ -1,9 +1,11 @@
 """Learned baselines for torchmix datasets: the GNS, its training, evaluation and the
 learned-vs-physical benchmark.
 
-    python -m models train --data data/quickstart --out runs/gns
-    python -m models evaluate --ckpt runs/gns/best.pt --data data/quickstart --out eval/
-    python -m models bench --ckpt runs/gns/best.pt --data data/quickstart --out bench/
+    torchmix train --data data/quickstart --out runs/gns      # --preset tiny on a CPU
+    torchmix evaluate --ckpt runs/gns/best.pt --data data/quickstart --out eval/
+    torchmix bench-learned --ckpt runs/gns/best.pt --data data/quickstart --out bench/
+
+(or ``python -m models train|evaluate|bench ...``).
 
 Depends on torchmix (file format, neighbour search, solver); never on datagen.
 """

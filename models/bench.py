@@ -1,4 +1,5 @@
-"""Learned vs physical solver on the same device and test scenes (``python -m models bench``).
+"""Learned vs physical solver on the same device and test scenes (``torchmix bench-learned``;
+``python -m models bench``).
 
 For each test trajectory (all from the same start frame ``history``, for ``--steps``
 frames):
@@ -15,7 +16,9 @@ frames):
   its cost;
 * ``torchmix dt x F`` (``--coarse F``, default 2): the same scene with an F times larger
   dt and ``write_every / F`` steps per frame, when the CFL check allows it - a cheaper
-  physical solver whose error against the ground truth is a real accuracy figure;
+  physical solver whose error against the ground truth is a real accuracy figure; where
+  ``write_every`` is not a multiple of F (or the CFL check refuses the larger dt) the row
+  is printed as not available, with the reason, in ``bench.md`` and ``bench.json``;
 * ``constant_velocity``: the trivial baseline ``x_{t+1} = 2 x_t - x_{t-1}``.
 
 Time per frame is wall time with the device synchronised, averaged over frames and
@@ -37,6 +40,7 @@ import torch
 
 import torchmix as tm
 from torchmix import io as tio
+from torchmix.cli import nonnegative_int, positive_int
 
 from . import physics
 from .evaluate import TrajectoryContext, _device, markdown_table, step_metrics, summarise
@@ -59,19 +63,26 @@ def _timed(fn, device: torch.device) -> tuple[Any, float]:
 
 
 def _physical(ctx: TrajectoryContext, start: int, steps: int, device: torch.device,
-              factor: int = 1) -> tuple[dict[str, torch.Tensor], float] | None:
+              factor: int = 1, why: list[str] | None = None
+              ) -> tuple[dict[str, torch.Tensor], float] | None:
     """torchmix rollout of frames start+1..start+steps (positions/fractions of all
-    particles, walls from the ground truth) and its time; None if not possible."""
+    particles, walls from the ground truth) and its time; None if not possible (the
+    reason is appended to ``why``)."""
+    why = [] if why is None else why
     if ctx.scene is None:
+        why.append("the scene cannot be rebuilt from the dataset")
         return None
     we = int(ctx.attrs["write_every"])
     if we % factor:
+        why.append(f"write_every {we} is not a multiple of --coarse {factor} (a frame "
+                   f"would not be a whole number of coarse steps)")
         return None
     scene = ctx.scene
     if factor != 1:
         try:
             scene = scene.replace(dt=scene.dt * factor)
-        except tm.SceneError:
+        except tm.SceneError as e:
+            why.append(f"dt x{factor} is refused: {e}")
             return None
     f = ctx.fluid
     v0 = ctx.sample["velocity"][f][:, 0].cpu().numpy() if "velocity" in ctx.sample else None
@@ -92,7 +103,8 @@ def _physical(ctx: TrajectoryContext, start: int, steps: int, device: torch.devi
                 als.append(state.alpha)
 
         _, seconds = _timed(run, device)
-    except tm.SimulationError:
+    except tm.SimulationError as e:
+        why.append(f"the simulation blew up: {e}")
         return None
     N, K = f.shape[0], ctx.sample["volume_fraction"].shape[-1]
     pos = ctx.sample["position"][:, start + 1: start + 1 + steps].clone()
@@ -103,9 +115,9 @@ def _physical(ctx: TrajectoryContext, start: int, steps: int, device: torch.devi
     return {"position": pos, "volume_fraction": alpha}, seconds
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "torchmix bench-learned") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m models bench",
+        prog=prog,
         description="Benchmark the learned simulator against torchmix (and the "
                     "constant-velocity baseline) on the same device and test scenes: "
                     "time per frame and per simulated second, accuracy against the "
@@ -116,10 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--split", default="test", choices=tio.SPLITS)
-    p.add_argument("--trajectories", type=int, default=4, help="test scenes (0: all)")
-    p.add_argument("--steps", type=int, default=0, help="frames per rollout (0: to the end)")
-    p.add_argument("--coarse", type=int, default=2,
-                   help="also run torchmix with dt x this factor (1: off)")
+    p.add_argument("--trajectories", type=nonnegative_int("4"), default=4,
+                   help="test scenes (0: all)")
+    p.add_argument("--steps", type=nonnegative_int("20"), default=0,
+                   help="frames per rollout (0: to the end)")
+    p.add_argument("--coarse", type=positive_int("2"), default=2,
+                   help="also run torchmix with dt x this factor (1: off); needs the "
+                        "dataset's write_every to be a multiple of it")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     return p
 
@@ -145,6 +160,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     frames: dict[str, int] = {m: 0 for m in methods}
     frame_dt = float(tio.load_metadata(args.data)["frame_dt"])
     particles = []
+    missing: dict[str, list[str]] = {m: [] for m in methods}  # why rows lack scenes
     for i in range(n):
         ctx = TrajectoryContext(ds, i, device)
         steps = ctx.T - 1 - start if args.steps <= 0 else min(args.steps, ctx.T - 1 - start)
@@ -153,13 +169,13 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
         rollout(model, case, sample, 1, start)  # warm-up (allocations, grid)
         runs: dict[str, tuple[dict, float] | None] = {
             "gns": _timed(lambda s=sample, n=steps: rollout(model, case, s, n, start), device),
-            "torchmix": _physical(ctx, start, steps, device),
+            "torchmix": _physical(ctx, start, steps, device, why=missing["torchmix"]),
             "constant_velocity": _timed(
                 lambda s=sample, n=steps: constant_velocity_rollout(s, n, start), device),
         }
         if args.coarse > 1:
-            runs[f"torchmix dt x{args.coarse}"] = _physical(ctx, start, steps, device,
-                                                           args.coarse)
+            m = f"torchmix dt x{args.coarse}"
+            runs[m] = _physical(ctx, start, steps, device, args.coarse, missing[m])
         for m, r in runs.items():
             if r is None:
                 continue
@@ -171,8 +187,16 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
     rows: dict[str, dict[str, Any]] = {}
     results = {}
     ref = seconds["torchmix"] / frames["torchmix"] if frames["torchmix"] else math.nan
+    notes = []
     for m in methods:
+        reasons = sorted(set(missing[m]))
+        if reasons:
+            notes.append(f"`{m}`: {len(missing[m])} of {n} scenes not run: "
+                         + "; ".join(reasons))
+            print(f"note: {notes[-1]}")
         if not curves[m]:
+            results[m] = {"available": False, "reason": "; ".join(reasons)}
+            rows[m] = {"trajectories": 0}  # printed as n/a
             continue
         res = summarise(curves[m])
         per_frame = seconds[m] / frames[m]
@@ -187,7 +211,7 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
            "phase_head": ck["config"]["phase_head"], "data": str(args.data),
            "split": args.split, "frame_dt": frame_dt, "start_frame": start,
            "fluid_particles": particles, "torch_threads": torch.get_num_threads(),
-           "methods": results}
+           "methods": results, "notes": notes}
     tio.atomic_write_text(out / "bench.json", json.dumps(doc, indent=1) + "\n")
     cols = ["trajectories", "ms_per_frame", "s_per_simulated_s", "speedup_vs_torchmix",
             "mse_1", "mse_20", "mse_full", "volume_drift_max", "density_error_mean",
@@ -202,8 +226,11 @@ def bench(args: argparse.Namespace) -> dict[str, Any]:
           "scenes the poured particles are simulated but, as in the dataset's windows, not "
           "scored).\n\n"
           + markdown_table(rows, cols))
+    if notes:
+        md += "\nNot run (n/a): " + " ".join(notes) + "\n"
     tio.atomic_write_text(out / "bench.md", md)
-    _plot(results, out / "speed_accuracy.png", dev_name)
+    _plot({m: r for m, r in results.items() if r.get("available", True)},
+          out / "speed_accuracy.png", dev_name)
     return doc
 
 
@@ -231,8 +258,8 @@ def _plot(results: dict[str, dict], path: Path, device: str) -> Path:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "torchmix bench-learned") -> int:
+    args = build_parser(prog).parse_args(argv)
     bench(args)
     print((Path(args.out) / "bench.md").read_text())
     return 0

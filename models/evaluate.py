@@ -1,4 +1,4 @@
-"""Rollout evaluation on the test split (``python -m models evaluate``).
+"""Rollout evaluation on the test split (``torchmix evaluate``).
 
 For every test trajectory the network is rolled out from the ground-truth history
 (frames ``0..history``) to the last frame, and so is the constant-velocity baseline.
@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from torchmix import io as tio
+from torchmix.cli import nonnegative_int
 
 from . import physics
 from .case import FLUID
@@ -225,9 +226,9 @@ def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alp
 Method = Callable[[TrajectoryContext, int, int], dict[str, torch.Tensor]]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "torchmix evaluate") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m models evaluate",
+        prog=prog,
         description="Roll a GNS checkpoint out on the test split of a dataset and measure "
                     "position error, phase volume drift, SPH density error and kinetic "
                     "energy error against the ground truth and a constant-velocity "
@@ -238,9 +239,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--split", default="test", choices=tio.SPLITS)
-    p.add_argument("--trajectories", type=int, default=0, help="limit (0: all)")
-    p.add_argument("--steps", type=int, default=0, help="rollout length (0: to the end)")
-    p.add_argument("--render", type=int, default=2, help="trajectories to render")
+    p.add_argument("--trajectories", type=nonnegative_int("4"), default=0,
+                   help="limit (0: all)")
+    p.add_argument("--steps", type=nonnegative_int("20"), default=0,
+                   help="rollout length (0: to the end)")
+    p.add_argument("--render", type=nonnegative_int("2"), default=2,
+                   help="trajectories to render")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     return p
 
@@ -309,8 +313,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     return doc
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "torchmix evaluate") -> int:
+    args = build_parser(prog).parse_args(argv)
     doc = evaluate(args)
     print((Path(args.out) / "metrics.md").read_text())
     return 0 if doc else 1

@@ -42,8 +42,10 @@ __all__ = [
     "DEFAULT_RESOLUTION",
     "PHASE_COLORS",
     "Camera",
+    "annotate",
     "contact_sheet",
     "phase_colors",
+    "phase_legend",
     "render",
     "render_sequence",
     "save_frames",
@@ -769,3 +771,60 @@ def contact_sheet(images: ArrayLike | Sequence[ArrayLike], cols: int, *, pad: in
         c0 = pad + (i % cols) * (w + pad)
         sheet[r0 : r0 + h, c0 : c0 + w] = t
     return sheet
+
+
+# --------------------------------------------------------------------------- labels
+
+
+def phase_legend(densities: Sequence[float], names: Sequence[str] | None = None,
+                 colors: ArrayLike | None = None) -> list[tuple[str, tuple[float, ...]]]:
+    """Legend entries ``(label, rgb)`` for :func:`annotate`: one per phase, labelled with
+    its rest density, e.g. ``"phase 0: 1000 kg/m^3"`` (or ``"red: 1000 kg/m^3"`` with
+    ``names``), in the colour ``render`` gives the pure phase."""
+    dens = [float(d) for d in densities]
+    pal = _palette(colors)
+    if len(dens) > pal.shape[0]:
+        raise ValueError(f"densities has {len(dens)} phases but colors has "
+                         f"{pal.shape[0]} entries; pass more colors")
+    if names is not None and len(names) < len(dens):
+        raise ValueError(f"names has {len(names)} entries for {len(dens)} phases")
+    return [(f"{names[k] if names is not None else f'phase {k}'}: {d:g} kg/m^3",
+             tuple(float(v) for v in pal[k])) for k, d in enumerate(dens)]
+
+
+def annotate(image: ArrayLike, title: str | None = None,
+             legend: Sequence[tuple[str, Sequence[float]]] | None = None, *,
+             height: int = 18, background: Sequence[float] = (1.0, 1.0, 1.0)) -> Tensor:
+    """The image with a caption band of ``height`` pixels below it: ``title`` (e.g. the
+    time, or "ground truth") on the left, then a colour swatch and label per ``legend``
+    entry (``(label, rgb)``, e.g. from :func:`phase_legend`).
+
+    Returns ``uint8 [H + height, W, 3]`` (CPU). Text that does not fit is cut at the
+    right edge. Uses Pillow's built-in font (Pillow ships with matplotlib)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    arr = _image(image)[..., :3]
+    if isinstance(height, bool) or not isinstance(height, int | np.integer) or height < 8:
+        raise ValueError(f"height must be an int of at least 8 pixels, got {height!r}")
+    h, w = arr.shape[:2]
+    canvas = Image.new("RGB", (w, h + int(height)), tuple(_rgb_u8(_rgb(background,
+                                                                        "background"))))
+    canvas.paste(Image.fromarray(np.ascontiguousarray(arr)), (0, 0))
+    draw = ImageDraw.Draw(canvas)
+    size = max(int(height) - 6, 8)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: a fixed bitmap font
+        font = ImageFont.load_default()
+    y = h + (int(height) - size) // 2 - 1
+    x = 4
+    if title:
+        draw.text((x, y), str(title), fill=(0, 0, 0), font=font)
+        x += int(draw.textlength(str(title), font=font)) + 12
+    for label, rgb in legend or ():
+        c = tuple(_rgb_u8(_rgb(rgb, f"legend colour of {label!r}")))
+        draw.rectangle((x, y + 2, x + size - 2, y + size), fill=c, outline=(60, 60, 60))
+        x += size + 3
+        draw.text((x, y), str(label), fill=(0, 0, 0), font=font)
+        x += int(draw.textlength(str(label), font=font)) + 10
+    return torch.from_numpy(np.asarray(canvas, dtype=np.uint8).copy())
