@@ -251,17 +251,22 @@ def sim_plain(s: State, n: int) -> State:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="torchmix bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--dims", type=int, nargs="+", default=[2, 3])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   help="cpu, cuda or cuda:N (default: cuda if a GPU is present, else cpu)")
+    p.add_argument("--dims", type=int, nargs="+", default=[2, 3],
+                   help="dimensions of the dam breaks in the size table (default: 2 3)")
     p.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="target fluid particle counts (default: CPU 1k-20k, CUDA 10k-2M)")
-    p.add_argument("--warmup", type=int, default=30, help="untimed steps first")
-    p.add_argument("--steps", type=int, default=50, help="timed steps")
+    p.add_argument("--warmup", type=int, default=30,
+                   help="untimed steps first, per scene (default: 30)")
+    p.add_argument("--steps", type=int, default=50, help="timed steps per scene (default: 50)")
     p.add_argument("--paper", action="store_true",
                    help="add the paper's 3D dam break (203k particles, dt 1 ms)")
     p.add_argument("--conservation", type=int, default=0, metavar="STEPS",
                    help="also run a long 2D dam break of STEPS steps and print drift")
-    p.add_argument("--conservation-n", type=int, default=20000)
+    p.add_argument("--conservation-n", type=int, default=20000, metavar="N",
+                   help="target fluid particle count of the --conservation dam break "
+                        "(default: 20000)")
     p.add_argument("--warm-start", action="store_true",
                    help="DFSPH density solves start from the previous step's stiffness "
                         "(Scene.warm_start) in the size table")
@@ -270,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--grad-sizes", type=int, nargs="+", default=None,
                    help="fluid particle counts for --grad (default: CPU 500 2k, CUDA 10k 100k)")
     p.add_argument("--grad-steps", type=int, default=10,
-                   help="rollout length for the --grad backward figures")
+                   help="rollout length for the --grad backward figures (default: 10)")
     a = p.parse_args(argv)
     device = torch.device(a.device)
     sizes = a.sizes or ([1000, 5000, 20000] if device.type == "cpu"

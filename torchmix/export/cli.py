@@ -92,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="for a recipe: override a value, as in `torchmix generate --set`")
     lr.add_argument("--device", default="cpu",
                     help="for a recipe: device for generation (default cpu)")
-    lr.add_argument("-q", "--quiet", action="store_true", help="no per-episode progress")
+    lr.add_argument("-q", "--quiet", action="store_true",
+                    help="no per-episode progress, and the video encoder's and the datasets "
+                         "library's own output cut to errors")
     return p
 
 
@@ -112,11 +114,26 @@ def _generate(recipe: str, out: Path, overrides: list[str], device: str, quiet: 
     return int(eps[0].load()(argv) or 0)
 
 
+def _quiet_encoders() -> None:
+    """For -q: SVT-AV1's banner and FFmpeg's info lines (both native, on stderr) and the
+    datasets library's progress bars down to errors (set before lerobot loads them)."""
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 log level: 1 = errors
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
+    try:
+        import av.logging
+
+        av.logging.set_libav_level(av.logging.ERROR)
+    except (ImportError, AttributeError):  # PyAV absent (require_lerobot says so) or old
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``torchmix export``; returns the exit code."""
     args = build_parser().parse_args(argv)
     if not args.push:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if args.quiet:
+        _quiet_encoders()
     from .lerobot import ExportError, export_lerobot, require_lerobot
 
     try:
