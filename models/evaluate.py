@@ -18,7 +18,8 @@ Per rollout step (frame ``history + s``) and method it measures, on fluid partic
 
 Writes ``metrics.json`` (aggregates and per-step curves), ``metrics.md``,
 ``error_vs_step.png`` and ``frames_<key>.png`` (ground truth | prediction rendered with
-:func:`torchmix.render.render` at the start, middle and end of the rollout).
+:func:`torchmix.render.render` at the start, middle and end of the rollout; each image
+titled with its column and rollout step, the sheet with a legend of the phases).
 """
 
 from __future__ import annotations
@@ -198,7 +199,9 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path, reference: dict 
 def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alpha: torch.Tensor,
                         start: int, path: Path, resolution: tuple[int, int] = (320, 200)
                         ) -> Path:
-    """PNG of ground truth (left) and prediction (right) at 3 rollout steps (rows)."""
+    """PNG of ground truth (left) and prediction (right) at 3 rollout steps (rows), each
+    image titled ("ground truth" / "prediction", rollout step and time), with a legend of
+    the phases (colour, rest density) below."""
     from torchmix import render as R
 
     f = ctx.fluid
@@ -216,11 +219,14 @@ def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alp
         ga = ctx.sample["volume_fraction"][f][:, start + 1 + s, : ctx.K].float().cpu()
         px = pred_pos[f][:, s].float().cpu()
         pa = pred_alpha[f][:, s, : ctx.K].float().cpu().clamp(0.0, 1.0)
-        for x, a in ((gx, ga), (px, pa)):
-            images.append(R.render(x, a, bounds=bounds, resolution=resolution, radius=radius,
-                                   boundary_x=walls if walls.numel() else None))
+        t = (start + 1 + s) * ctx.frame_dt
+        for x, a, name in ((gx, ga, "ground truth"), (px, pa, "prediction")):
+            img = R.render(x, a, bounds=bounds, resolution=resolution, radius=radius,
+                           boundary_x=walls if walls.numel() else None)
+            images.append(R.annotate(img, title=f"{name}, step {s + 1} (t = {t:.3g} s)"))
     sheet = R.contact_sheet(images, cols=2)
-    return R.save_png(sheet, path)
+    legend = R.phase_legend(ctx.densities.tolist())
+    return R.save_png(R.annotate(sheet, title=f"{ctx.key}:", legend=legend), path)
 
 
 Method = Callable[[TrajectoryContext, int, int], dict[str, torch.Tensor]]

@@ -779,8 +779,8 @@ def contact_sheet(images: ArrayLike | Sequence[ArrayLike], cols: int, *, pad: in
 def phase_legend(densities: Sequence[float], names: Sequence[str] | None = None,
                  colors: ArrayLike | None = None) -> list[tuple[str, tuple[float, ...]]]:
     """Legend entries ``(label, rgb)`` for :func:`annotate`: one per phase, labelled with
-    its rest density, e.g. ``"phase 0: 1000 kg/m^3"`` (or ``"red: 1000 kg/m^3"`` with
-    ``names``), in the colour ``render`` gives the pure phase."""
+    its rest density (4 significant digits), e.g. ``"phase 0: 1000 kg/m^3"`` (or
+    ``"red: 1000 kg/m^3"`` with ``names``), in the colour ``render`` gives the pure phase."""
     dens = [float(d) for d in densities]
     pal = _palette(colors)
     if len(dens) > pal.shape[0]:
@@ -788,7 +788,7 @@ def phase_legend(densities: Sequence[float], names: Sequence[str] | None = None,
                          f"{pal.shape[0]} entries; pass more colors")
     if names is not None and len(names) < len(dens):
         raise ValueError(f"names has {len(names)} entries for {len(dens)} phases")
-    return [(f"{names[k] if names is not None else f'phase {k}'}: {d:g} kg/m^3",
+    return [(f"{names[k] if names is not None else f'phase {k}'}: {d:.4g} kg/m^3",
              tuple(float(v) for v in pal[k])) for k, d in enumerate(dens)]
 
 
