@@ -8,6 +8,10 @@ recovered values against the truth.
 
     python examples/calibrate.py            # about a minute on one CPU core
     python examples/calibrate.py --device cuda
+    python examples/calibrate.py --iterations 3 --frames 2 --every 2 --tolerance 1  # a check
+
+Exit status 0 when every recovered value is within ``--tolerance`` (relative) of the
+truth.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import time
 import torch
 
 import torchmix as tm
+from torchmix.cli import positive_float, positive_int
 
 TRUE = {"Cm": 0.02, "Dm": 0.004, "rho_heavy": 1300.0}
 GUESS = {"Cm": 0.012, "Dm": 0.007, "rho_heavy": 1150.0}
@@ -56,11 +61,16 @@ def trajectory(sim: tm.Simulator, s: tm.State, frames: int, every: int, checkpoi
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--iterations", type=int, default=60)
-    ap.add_argument("--frames", type=int, default=6)
-    ap.add_argument("--every", type=int, default=5, help="steps between target frames")
-    ap.add_argument("--lr", type=float, default=0.08)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    ap.add_argument("--iterations", type=positive_int("60"), default=60,
+                    help="gradient descent iterations")
+    ap.add_argument("--frames", type=positive_int("6"), default=6, help="target frames")
+    ap.add_argument("--every", type=positive_int("5"), default=5,
+                    help="steps between target frames")
+    ap.add_argument("--lr", type=positive_float("0.08"), default=0.08,
+                    help="Adam step, relative to each parameter's magnitude")
+    ap.add_argument("--tolerance", type=positive_float("0.05"), default=0.05,
+                    help="relative error of every recovered value for exit status 0")
     a = ap.parse_args(argv)
 
     scene = make_scene()
@@ -111,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         worst = max(worst, err)
         print(f"{name:<10} {TRUE[name]:>10.5g} {GUESS[name]:>10.5g} {got:>10.5g} "
               f"{100 * err:>7.2f}%")
-    return 0 if worst < 0.05 else 1
+    return 0 if worst < a.tolerance else 1
 
 
 if __name__ == "__main__":
