@@ -168,6 +168,11 @@ def test_evaluate_writes_metrics_plots_frames(trained, tiny_data, tmp_path):
                           "--out", str(tmp_path), "--render", "1"]) == 0
     for name in ("metrics.json", "metrics.md", "error_vs_step.png", "frames_00000.png"):
         assert (tmp_path / name).stat().st_size > 0, name
+    from PIL import Image
+
+    # 3 rows x 2 columns of 320x200 frames, each with a title band (ground truth /
+    # prediction), and a legend band (phases, densities) under the sheet
+    assert Image.open(tmp_path / "frames_00000.png").size == (2 + 2 * 322, 2 + 3 * 220 + 18)
     doc = json.loads((tmp_path / "metrics.json").read_text())
     agg = doc["methods"]["gns"]["aggregate"]
     assert agg["mse_1"] > 0 and agg["mse_5"] is not None and agg["mse_20"] is None
@@ -302,3 +307,67 @@ def test_flux_head_limiter_in_forward(tiny_data):
     used = vol0 > 0
     assert ((vol[:, used] - vol0[used]).abs() / vol0[used]).max() < 1e-5
     assert (a.sum(-1) - 1).abs().max() < 1e-5
+
+
+def test_preset_tiny_sets_defaults_and_explicit_options_win():
+    a = build_parser().parse_args(["--data", "x", "--preset", "tiny"])
+    assert (a.latent, a.mp_steps, a.val_trajectories) == (32, 3, 1)
+    b = build_parser().parse_args(["--data", "x", "--latent", "16", "--preset", "tiny"])
+    assert (b.latent, b.mp_steps) == (16, 3)
+    assert build_parser().parse_args(["--data", "x"]).latent == 128
+
+
+def test_validation_past_its_deadline_is_bounded(trained, tiny_data):
+    """--minutes: a validation that starts past the deadline measures one window and
+    only the rollouts it is told it must (a rollout is whole or not at all)."""
+    from models.train import validate
+
+    model, case, _ = load_checkpoint(trained / "last.pt")
+    full = validate(model, case, str(tiny_data), torch.device("cpu"), 3, 1, 2)
+    assert (full["val_windows"], full["val_trajectories"], full["val_cut"]) == (3, 1, False)
+    late = validate(model, case, str(tiny_data), torch.device("cpu"), 3, 1, 2, deadline=0.0,
+                    min_rollouts=0)
+    assert (late["val_windows"], late["val_trajectories"], late["val_cut"]) == (1, 0, True)
+    assert late["val_rollout_mse"] != late["val_rollout_mse"]  # NaN: no rollout measured
+    one = validate(model, case, str(tiny_data), torch.device("cpu"), 3, 1, 2, deadline=0.0)
+    assert one["val_trajectories"] == 1 and one["val_rollout_mse"] == full["val_rollout_mse"]
+
+
+def test_minutes_budget_reserves_time_for_validation(tiny_data, tmp_path):
+    """With a budget the run stops early enough for its final validation: the budget
+    is 5 s; training stops before it, with a reserve for the validation."""
+    import time
+
+    t0 = time.perf_counter()
+    out = train(_args(tiny_data, tmp_path, "--steps", "100000", "--minutes", str(5 / 60),
+                      "--val-every", "100000", "--val-windows", "2",
+                      "--val-trajectories", "1", "--val-rollout-steps", "6"))
+    wall = time.perf_counter() - t0
+    ck = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert 1 <= ck["step"] == out["step"] < 100000
+    assert out["val_rollout_mse"] > 0  # validated at the stop
+    # ends about on time (the old loop validated after the whole budget had gone)
+    seconds = float(out["seconds"])
+    assert seconds < 5.0 and wall < 5.0 + 3.0, (seconds, wall)
+
+
+def test_bench_says_why_the_coarse_row_is_missing(trained, tmp_path):
+    """write_every 3 is not a multiple of --coarse 2: the row is marked not available,
+    with the reason, in bench.md, bench.json and on stdout (it used to vanish)."""
+    odd = tmp_path / "odd"
+    assert datagen_cli.main(["quickstart", "--out", str(odd), "--device", "cpu", "-q",
+                             *[v.replace("write_every=2", "write_every=3") for v in TINY]]
+                            ) == 0
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert bench_main(["--ckpt", str(trained / "last.pt"), "--data", str(odd),
+                           "--out", str(tmp_path / "b"), "--steps", "2"]) == 0
+    assert "note: `torchmix dt x2`: 1 of 1 scenes not run: write_every 3" in buf.getvalue()
+    md = (tmp_path / "b" / "bench.md").read_text()
+    assert "| torchmix dt x2 | 0 | n/a |" in md and "not a multiple of --coarse 2" in md
+    doc = json.loads((tmp_path / "b" / "bench.json").read_text())
+    assert doc["methods"]["torchmix dt x2"]["available"] is False
+    assert "timing" in doc["methods"]["torchmix"]

@@ -311,3 +311,30 @@ def test_cuda_matches_cpu():
     # default radius and bounds, 2D
     x2 = torch.rand(2000, 2, generator=g)
     assert torch.equal(R.render(x2.cuda()).cpu(), R.render(x2))
+
+
+def test_annotate_adds_a_caption_band_with_title_and_legend_swatches():
+    img = torch.zeros(40, 200, 3, dtype=torch.uint8)
+    legend = R.phase_legend([1000.0, 1300.0], names=["red", "blue"])
+    assert [label for label, _ in legend] == ["red: 1000 kg/m^3", "blue: 1300 kg/m^3"]
+    out = R.annotate(img, title="t = 0.5 s", legend=legend)
+    assert out.shape == (40 + 18, 200, 3) and out.dtype == torch.uint8
+    assert torch.equal(out[:40], img)  # the frame itself untouched
+    band = out[40:].reshape(-1, 3)
+    for _, rgb in legend:  # a swatch of each phase's pure colour
+        c = torch.tensor(R._rgb_u8(rgb), dtype=torch.uint8)
+        assert (band == c).all(1).sum() >= 20, rgb
+    assert ((band < 100).all(1)).sum() > 20  # dark text pixels (title, labels)
+    plain = R.annotate(img)
+    assert (plain[40:] == 255).all()  # nothing asked, an empty band
+    assert R.phase_legend([998.2])[0][0] == "phase 0: 998.2 kg/m^3"
+
+
+def test_annotate_and_legend_reject_bad_input():
+    img = torch.zeros(10, 10, 3, dtype=torch.uint8)
+    with pytest.raises(ValueError, match="height"):
+        R.annotate(img, height=2)
+    with pytest.raises(ValueError, match="uint8"):
+        R.annotate(torch.zeros(10, 10, 3))
+    with pytest.raises(ValueError, match="names has 1 entries for 2 phases"):
+        R.phase_legend([1.0, 2.0], names=["a"])
