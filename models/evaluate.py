@@ -1,4 +1,4 @@
-"""Rollout evaluation on the test split (``python -m models evaluate``).
+"""Rollout evaluation on the test split (``torchmix evaluate``).
 
 For every test trajectory the network is rolled out from the ground-truth history
 (frames ``0..history``) to the last frame, and so is the constant-velocity baseline.
@@ -18,7 +18,8 @@ Per rollout step (frame ``history + s``) and method it measures, on fluid partic
 
 Writes ``metrics.json`` (aggregates and per-step curves), ``metrics.md``,
 ``error_vs_step.png`` and ``frames_<key>.png`` (ground truth | prediction rendered with
-:func:`torchmix.render.render` at the start, middle and end of the rollout).
+:func:`torchmix.render.render` at the start, middle and end of the rollout; each image
+titled with its column and rollout step, the sheet with a legend of the phases).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 
 from torchmix import io as tio
+from torchmix.cli import nonnegative_int
 
 from . import physics
 from .case import FLUID
@@ -197,7 +199,9 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path, reference: dict 
 def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alpha: torch.Tensor,
                         start: int, path: Path, resolution: tuple[int, int] = (320, 200)
                         ) -> Path:
-    """PNG of ground truth (left) and prediction (right) at 3 rollout steps (rows)."""
+    """PNG of ground truth (left) and prediction (right) at 3 rollout steps (rows), each
+    image titled ("ground truth" / "prediction", rollout step and time), with a legend of
+    the phases (colour, rest density) below."""
     from torchmix import render as R
 
     f = ctx.fluid
@@ -215,19 +219,22 @@ def render_side_by_side(ctx: TrajectoryContext, pred_pos: torch.Tensor, pred_alp
         ga = ctx.sample["volume_fraction"][f][:, start + 1 + s, : ctx.K].float().cpu()
         px = pred_pos[f][:, s].float().cpu()
         pa = pred_alpha[f][:, s, : ctx.K].float().cpu().clamp(0.0, 1.0)
-        for x, a in ((gx, ga), (px, pa)):
-            images.append(R.render(x, a, bounds=bounds, resolution=resolution, radius=radius,
-                                   boundary_x=walls if walls.numel() else None))
+        t = (start + 1 + s) * ctx.frame_dt
+        for x, a, name in ((gx, ga, "ground truth"), (px, pa, "prediction")):
+            img = R.render(x, a, bounds=bounds, resolution=resolution, radius=radius,
+                           boundary_x=walls if walls.numel() else None)
+            images.append(R.annotate(img, title=f"{name}, step {s + 1} (t = {t:.3g} s)"))
     sheet = R.contact_sheet(images, cols=2)
-    return R.save_png(sheet, path)
+    legend = R.phase_legend(ctx.densities.tolist())
+    return R.save_png(R.annotate(sheet, title=f"{ctx.key}:", legend=legend), path)
 
 
 Method = Callable[[TrajectoryContext, int, int], dict[str, torch.Tensor]]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "torchmix evaluate") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m models evaluate",
+        prog=prog,
         description="Roll a GNS checkpoint out on the test split of a dataset and measure "
                     "position error, phase volume drift, SPH density error and kinetic "
                     "energy error against the ground truth and a constant-velocity "
@@ -238,9 +245,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--split", default="test", choices=tio.SPLITS)
-    p.add_argument("--trajectories", type=int, default=0, help="limit (0: all)")
-    p.add_argument("--steps", type=int, default=0, help="rollout length (0: to the end)")
-    p.add_argument("--render", type=int, default=2, help="trajectories to render")
+    p.add_argument("--trajectories", type=nonnegative_int("4"), default=0,
+                   help="limit (0: all)")
+    p.add_argument("--steps", type=nonnegative_int("20"), default=0,
+                   help="rollout length (0: to the end)")
+    p.add_argument("--render", type=nonnegative_int("2"), default=2,
+                   help="trajectories to render")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     return p
 
@@ -309,8 +319,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     return doc
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "torchmix evaluate") -> int:
+    args = build_parser(prog).parse_args(argv)
     doc = evaluate(args)
     print((Path(args.out) / "metrics.md").read_text())
     return 0 if doc else 1

@@ -110,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "default)")
     lr.add_argument("--private", action="store_true", help="with --push: a private repo")
     _recipe_args(lr)
-    lr.add_argument("-q", "--quiet", action="store_true", help="no per-episode progress")
+    lr.add_argument("-q", "--quiet", action="store_true",
+                    help="no per-episode progress, and the video encoder's and the datasets "
+                         "library's own output cut to errors")
     lb = sub.add_parser(
         "lagrangebench", help="a LagrangeBench 0.2.0 dataset (constant N, typed phases)",
         description="Export a torchmix dataset as a LagrangeBench dataset: self-contained "
@@ -192,6 +194,19 @@ def _main_lagrangebench(args) -> int:
     return 0
 
 
+def _quiet_encoders() -> None:
+    """For -q: SVT-AV1's banner and FFmpeg's info lines (both native, on stderr) and the
+    datasets library's progress bars down to errors (set before lerobot loads them)."""
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 log level: 1 = errors
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
+    try:
+        import av.logging
+
+        av.logging.set_libav_level(av.logging.ERROR)
+    except (ImportError, AttributeError):  # PyAV absent (require_lerobot says so) or old
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``torchmix export``; returns the exit code."""
     args = build_parser().parse_args(argv)
@@ -199,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
         return _main_lagrangebench(args)
     if not args.push:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if args.quiet:
+        _quiet_encoders()
     from .lerobot import ExportError, export_lerobot, require_lerobot
 
     try:
