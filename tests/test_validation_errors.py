@@ -108,3 +108,101 @@ def test_gradients_not_silently_dropped(scene):
     assert out.x.requires_grad
     (g,) = torch.autograd.grad(out.x.sum(), x)
     assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+# -- not a State ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [{"x": torch.zeros(3, 2)}, torch.zeros(3, 2), None])
+def test_step_of_a_non_state_says_what_a_state_is(scene, bad):
+    for call in (tm.step, lambda s: tm.rollout(s, 1), tm.Simulator(scene)):
+        with pytest.raises(TypeError, match=r"needs a torchmix\.State.*"
+                           r"scene\.initial_state\(.*tm\.State\("):
+            call(bad)
+
+
+def test_batch_stack_of_a_non_state(scene):
+    from torchmix.batch import BatchedScene
+
+    batch = BatchedScene.from_scenes([scene])
+    with pytest.raises(TypeError, match=r"states\[0\].*needs a torchmix\.State"):
+        batch.stack([{"x": torch.zeros(3, 2)}])
+
+
+# -- a stepped state edited in place is validated again ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stepped(scene):
+    return tm.step(scene.initial_state())
+
+
+def _copy(s):
+    """A trusted copy of a stepped state (fresh tensors, so edits do not leak)."""
+    return tm.State(x=s.x.clone(), v=s.v.clone(), alpha=s.alpha.clone(),
+                    accel=s.accel.clone(), t=s.t.clone(), scene=s.scene, info=dict(s.info),
+                    active_count=s.active_count, _trusted=True)
+
+
+def test_stepped_state_is_trusted_until_edited(stepped):
+    s = _copy(stepped)
+    assert s.is_trusted()
+    assert not stepped.replace().is_trusted()  # replace() gives an untrusted state
+    with torch.no_grad():  # in-place edits under no_grad bump the version counters too
+        s.v[0, 0] += 0.0
+    assert not s.is_trusted()
+    s = _copy(stepped)
+    s.x.data = s.x.data.clone()  # new storage, same version counter
+    assert not s.is_trusted()
+
+
+def test_inplace_alpha_edit_is_not_clamped_silently(stepped):
+    s = _copy(stepped)
+    with torch.no_grad():
+        s.alpha[0] = torch.tensor([1.5, -0.5])
+    with pytest.raises(tm.StateError, match=r"alpha must lie in \[0, 1\]"):
+        tm.step(s)
+
+
+@pytest.mark.parametrize("name", ["x", "v", "accel"])
+def test_inplace_nan_is_a_state_error(stepped, name):
+    s = _copy(stepped)
+    getattr(s, name)[3, 0] = float("nan")
+    with pytest.raises(tm.StateError, match=rf"{name} has 1 NaN/inf"):
+        tm.step(s)
+
+
+def test_inplace_edit_is_caught_by_rollout_simulator_and_batch(stepped):
+    from torchmix.batch import BatchedScene
+
+    s = _copy(stepped)
+    s.x[0, 0] = 100.0
+    with pytest.raises(tm.StateError, match=r"outside the domain"):
+        tm.rollout(s, 2)
+    with pytest.raises(tm.StateError, match=r"outside the domain"):
+        tm.Simulator(s.scene)(s)
+    with pytest.raises(tm.StateError, match=r"outside the domain"):
+        BatchedScene.from_scenes([s.scene]).stack([s])
+
+
+def test_inplace_edit_of_a_batch_split_state(scene):
+    from torchmix import batch as tb
+
+    b = tb.BatchedScene.from_scenes([scene, scene])
+    parts = tb.step(b.initial_state()).split()
+    assert all(p.is_trusted() for p in parts)
+    parts[1].alpha[0, 0] = 2.0
+    with pytest.raises(tm.StateError, match=r"alpha must lie"):
+        tm.step(parts[1])
+    # scene 0's tensors are views of the same batch tensors (one version counter), so
+    # it is validated again too, and passes: its rows were not touched
+    assert not parts[0].is_trusted()
+    tm.step(parts[0])
+
+
+def test_trust_check_is_cheap(stepped):
+    import timeit
+
+    s = _copy(stepped)
+    per_call = min(timeit.repeat(s.is_trusted, number=200, repeat=5)) / 200
+    assert per_call < 50e-6  # a few attribute reads (about 2 us here), never a validation

@@ -54,7 +54,7 @@ from .kernels import forces as k_forces
 from .kernels import neighbors as k_nbr
 from .scene import Scene, cubic_spline_sigma
 from .solver import WARM_START_SCALE, SimulationError, emit_rows
-from .state import State
+from .state import State, require_state
 
 __all__ = ["BatchedScene", "BatchedState", "BatchError", "step", "rollout"]
 
@@ -153,9 +153,10 @@ class BatchedScene:
         K = self.phase_count
         xs, vs, als, acs, ks, ts = [], [], [], [], [], []
         for b, (sc, st) in enumerate(zip(self.scenes, states, strict=True)):
+            require_state(st, f"BatchedScene.stack: states[{b}]")
             if st.scene is not sc:
                 raise BatchError(f"states[{b}].scene is not scenes[{b}]")
-            if not st._trusted:
+            if not st.is_trusted():
                 st.validate()
             if st.dtype != ref.dtype or st.device != ref.device:
                 raise BatchError(f"states[{b}] is {st.dtype} on {st.device}, states[0] "

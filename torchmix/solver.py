@@ -37,7 +37,7 @@ from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import wcsph as k_wcsph
 from .scene import Scene, cubic_spline_sigma
-from .state import State
+from .state import State, require_state
 
 __all__ = ["step", "rollout", "Simulator", "SimulationError", "Solver", "Params"]
 
@@ -648,7 +648,8 @@ def step(state: State) -> State:
     require grad (for parameter gradients use :class:`Simulator`).
     Raises :class:`SimulationError` when the simulation blows up.
     """
-    if not state._trusted:
+    require_state(state, "torchmix.step")
+    if not state.is_trusted():
         state.validate()
     return _solver_for(state.scene, state.device, state.dtype).step(state)
 
@@ -686,7 +687,8 @@ def rollout(state: State, steps: int, every: int = 1, *, checkpoint: bool = Fals
     step's input state for backward and recomputes the step during backward (memory
     grows by one state per step instead of all the step's intermediates).
     """
-    if not state._trusted:
+    require_state(state, "torchmix.rollout")
+    if not state.is_trusted():
         state.validate()
     solver = _solver_for(state.scene, state.device, state.dtype)
     if params is None:
@@ -740,9 +742,10 @@ class Simulator(torch.nn.Module):
 
     def forward(self, state: State, steps: int = 1, *, checkpoint: bool = False,
                 pressure_gradient: str = "unrolled") -> State:
+        require_state(state, "Simulator")
         if state.scene is not self.scene:
             raise ValueError("state.scene is not this Simulator's scene")
-        if not state._trusted:
+        if not state.is_trusted():
             state.validate()
         out, _ = rollout(state, steps, every=max(steps, 1), checkpoint=checkpoint,
                          params=self.params(state), pressure_gradient=pressure_gradient)

@@ -18,6 +18,28 @@ ALPHA_SUM_TOL = 1e-4
 """How far the rows of ``alpha`` may be from summing to one at the API boundary."""
 
 
+def require_state(obj: Any, where: str) -> None:
+    """Raise TypeError unless ``obj`` is a :class:`State`; ``where`` names the caller."""
+    if isinstance(obj, State):
+        return
+    hint = ""
+    if type(obj).__name__ == "BatchedState":
+        hint = " (a BatchedState is stepped by torchmix.batch.step)"
+    raise TypeError(
+        f"{where} needs a torchmix.State, got {type(obj).__name__}{hint}. A State holds "
+        "the particle tensors of one scene (x, v, alpha, accel [N, D or K], t) together "
+        "with its Scene; make one with scene.initial_state(device=..., dtype=...) or "
+        "tm.State(x=..., v=..., alpha=..., accel=..., t=torch.tensor(0.0, "
+        "dtype=torch.float64), scene=scene)"
+    )
+
+
+def _stamp(tensors: tuple) -> tuple:
+    """The version counter and storage address of each tensor (None for non-tensors)."""
+    return tuple((t._version, t.data_ptr()) if isinstance(t, torch.Tensor) else None
+                 for t in tensors)
+
+
 @dataclass(frozen=True, eq=False)
 class State:
     """Dynamic state of a multiphase SPH simulation.
@@ -64,6 +86,15 @@ class State:
         if self.active_count is None:
             rows = getattr(self.x, "shape", (0,))
             object.__setattr__(self, "active_count", int(rows[0]) if len(rows) else 0)
+        object.__setattr__(self, "_trust_stamp", _stamp(self._tensors()) if self._trusted else None)
+
+    def _tensors(self) -> tuple:
+        return (self.x, self.v, self.alpha, self.accel, self.t, self.kappa)
+
+    def is_trusted(self) -> bool:
+        """True for a state made by a step whose tensors have not changed since (no
+        in-place write, no new storage): such a state needs no :meth:`validate`."""
+        return self._trusted and _stamp(self._tensors()) == self._trust_stamp
 
     @staticmethod
     def from_scene(scene: Scene, device: Any = "cpu", dtype: Any = None) -> State:
