@@ -34,7 +34,7 @@ def test_spacing_larger_than_the_fluid_is_an_error(build, kw):
 
 
 def test_fill_fractions_are_checked():
-    with pytest.raises(tm.SceneError, match=r"fill must be in \(0, 1\]"):
+    with pytest.raises(tm.SceneError, match=r"fill must be in \[0, 1\]"):
         pouring(dim=2, spacing=0.05, fill=2.0)
     with pytest.raises(tm.SceneError, match=r"fill must be in \(0, 1\]"):
         gears(dim=2, spacing=0.05, fill=0.0)
@@ -104,7 +104,7 @@ def test_integer_fields(scene):
         scene.replace(max_iterations=1.5)
     with pytest.raises(tm.SceneError, match=r"min_iterations must be an integer"):
         scene.replace(min_iterations=True)
-    with pytest.raises(tm.SceneError, match=r"capacity must be an integer"):
+    with pytest.raises(tm.SceneError, match=r"capacity must be a non-negative integer"):
         scene.replace(capacity=200.5)
     with pytest.raises(tm.SceneError, match=r"capacity=3000000000 is above"):
         scene.replace(capacity=3_000_000_000)

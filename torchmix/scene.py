@@ -47,8 +47,61 @@ radius, so this is the usual acoustic Courant number 0.4 on the particle spacing
 h let a pouring jet blow up)."""
 
 
+MIN_SUPPORT_FACTOR = 1.5
+"""Smallest allowed ``support_factor`` (h / spacing). Below sqrt(2) = 1.414 a particle of
+the lattice sees only its 2 D axis neighbours (none at all below 1): the pressure solve
+then cannot hold the fluid (a 2D hydrostatic block collapsed by a particle spacing in 150
+steps at 1.0 and 1.2, held at 1.5 and above)."""
+
+ALPHA_SUM_TOL = 1e-4
+"""How far the rows of ``alpha`` may be from summing to one at the API boundary."""
+
+INDEX_LIMIT = 2**31 - 1
+"""Neighbour lists hold int32 indices: at most this many fluid (or boundary) rows."""
+
+
 class SceneError(ValueError):
     """A scene parameter is invalid; the message names the field and the fix."""
+
+
+def lattice_neighbor_count(support_factor: float, dim: int) -> int:
+    """Neighbours (self excluded) a particle of the ideal lattice has within the support
+    radius ``h = support_factor * spacing``, counting those at distance h too."""
+    m = int(math.floor(support_factor))
+    r2 = support_factor**2 * (1.0 + 1e-9)
+    ax = np.arange(-m, m + 1, dtype=np.float64) ** 2
+    rest = r2 - (ax if dim == 2 else (ax[:, None] + ax[None, :]).ravel())
+    rest = rest[rest >= 0]
+    return int((2 * np.floor(np.sqrt(rest)) + 1).sum()) - 1
+
+
+def check_values(name: str, a: np.ndarray) -> None:
+    """SceneError if the array ``name`` has NaN/inf entries."""
+    bad = int((~np.isfinite(a)).sum())
+    if bad:
+        raise SceneError(f"{name} has {bad} NaN/inf entries; give finite values")
+
+
+def check_fractions(name: str, a: np.ndarray, fix: str) -> None:
+    """SceneError unless the rows of fractions ``a`` [N, K] lie in [0, 1] and sum to 1."""
+    if not a.size:
+        return
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0.0 or hi > 1.0:
+        raise SceneError(f"{name} must lie in [0, 1], found values in [{lo:.3g}, {hi:.3g}]; "
+                         f"{fix}")
+    dev = float(np.abs(a.sum(1) - 1.0).max())
+    if dev > ALPHA_SUM_TOL:
+        raise SceneError(f"{name} rows must sum to 1, worst row is off by {dev:.3g}; "
+                         f"normalise with {name} / {name}.sum(1, keepdims=True)")
+
+
+def _integer(name: str, val: Any, lo: int) -> int:
+    """``val`` as an int >= lo, or SceneError naming ``name``."""
+    if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or int(val) < lo:
+        kind = "a non-negative integer" if lo == 0 else f"an integer >= {lo}"
+        raise SceneError(f"{name} must be {kind}, got {val!r}")
+    return int(val)
 
 
 def cubic_spline_sigma(dim: int, h: float) -> float:
@@ -229,6 +282,14 @@ class Scene:
             if not math.isfinite(val) or val <= 0:
                 raise SceneError(f"{name} must be a positive number, got {val!r}")
             set_(self, name, val)
+        if self.support_factor < MIN_SUPPORT_FACTOR:
+            raise SceneError(
+                f"support_factor={self.support_factor:g} is too small: the support radius "
+                "h = support_factor * spacing must reach the diagonal lattice neighbours at "
+                "sqrt(2) * spacing, or each particle sees only its axis neighbours (none "
+                "below 1) and the pressure solve cannot hold the fluid; use support_factor "
+                f">= {MIN_SUPPORT_FACTOR} (the default 2 is the usual cubic-spline choice)"
+            )
         for name in ("Cm", "Dm", "viscosity", "tol_density", "tol_divergence"):
             val = float(getattr(self, name))
             if not math.isfinite(val) or val < 0:
@@ -243,6 +304,8 @@ class Scene:
             raise SceneError(
                 f"mixture={self.mixture!r} is not known; choose one of {', '.join(MIXTURES)}"
             )
+        for name in ("min_iterations", "max_iterations"):
+            set_(self, name, _integer(name, getattr(self, name), 1))
         if not (1 <= int(self.min_iterations) <= int(self.max_iterations)):
             raise SceneError(
                 "need 1 <= min_iterations <= max_iterations, got "
@@ -255,17 +318,37 @@ class Scene:
         g = tuple(float(c) for c in g)
         if len(g) != D:
             raise SceneError(f"gravity must have {D} components for dim={D}, got {len(g)}")
+        if not all(math.isfinite(c) for c in g):
+            raise SceneError(f"gravity must be finite (m/s^2), got {g}")
         set_(self, "gravity", g)
         lo, hi = (tuple(float(c) for c in b) for b in self.domain)
+        if not all(math.isfinite(c) for c in lo + hi):
+            raise SceneError(f"domain must be finite (m): particles must stay inside a "
+                             f"bounded box, got lo={lo}, hi={hi}")
         if len(lo) != D or len(hi) != D or any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise SceneError(f"domain must be (lo, hi) with {D} components each and lo < hi")
         set_(self, "domain", (lo, hi))
         if self.sound_speed is None:
             set_(self, "sound_speed", 10.0 * self.speed_scale)
+        c_s = float(self.sound_speed)
+        if not math.isfinite(c_s) or c_s <= 0:
+            raise SceneError(f"sound_speed must be a positive number (m/s) or None "
+                             f"(10 x speed_scale), got {self.sound_speed!r}")
+        set_(self, "sound_speed", c_s)
         if self.max_neighbors is None:
             set_(self, "max_neighbors", 48 if D == 2 else 96)
         if self.max_boundary_neighbors is None:
             set_(self, "max_boundary_neighbors", 48 if D == 2 else 96)
+        for name in ("max_neighbors", "max_boundary_neighbors"):
+            set_(self, name, _integer(name, getattr(self, name), 0))
+        need = lattice_neighbor_count(self.support_factor, D)
+        if self.max_neighbors < need:
+            raise SceneError(
+                f"max_neighbors={self.max_neighbors} is below the {need} neighbours a "
+                f"particle of the ideal lattice has within h = {self.support_factor:g} x "
+                f"spacing (support_factor); raise max_neighbors to about {2 * need} "
+                "(compressed fluid has more) or lower support_factor"
+            )
         x0 = np.ascontiguousarray(np.asarray(self.initial_x, np.float64))
         a0 = np.ascontiguousarray(np.asarray(self.initial_alpha, np.float64))
         if x0.ndim != 2 or x0.shape[1] != D:
@@ -275,6 +358,13 @@ class Scene:
                 f"initial_alpha must have shape [N, K] = [{x0.shape[0]}, {len(dens)}], "
                 f"got {a0.shape}"
             )
+        check_values("initial_x", x0)
+        check_values("initial_alpha", a0)
+        check_fractions("initial_alpha", a0, "fix the initial fractions")
+        out = int(((x0 < np.asarray(lo)) | (x0 > np.asarray(hi))).any(1).sum())
+        if out:
+            raise SceneError(f"initial_x has {out} particles outside the domain {(lo, hi)}; "
+                             "move them inside or enlarge domain")
         set_(self, "initial_x", x0)
         set_(self, "initial_alpha", a0)
         b = self.boundary
@@ -298,11 +388,23 @@ class Scene:
             from .emitters import emitters_capacity
 
             set_(self, "capacity", x0.shape[0] + emitters_capacity(self.emitters, self.spacing))
-        if int(self.capacity) < x0.shape[0]:
+        set_(self, "capacity", _integer("capacity", self.capacity, 0))
+        if self.capacity < x0.shape[0]:
             raise SceneError(
                 f"capacity={self.capacity} is below the {x0.shape[0]} initial particles"
             )
-        set_(self, "capacity", int(self.capacity))
+        if self.capacity > INDEX_LIMIT or self.boundary_count > INDEX_LIMIT:
+            raise SceneError(
+                f"capacity={self.capacity} is above {INDEX_LIMIT} fluid rows (or the "
+                f"boundary has {self.boundary_count} particles): the neighbour lists hold "
+                "int32 indices; use a coarser spacing or a smaller domain"
+            )
+        if self.capacity == 0:
+            raise SceneError(
+                "the scene has no fluid particles: initial_x is empty and no emitters add "
+                "any; give initial_x (e.g. torchmix.scenes.lattice_block(lo, hi, spacing)) "
+                "or emitters"
+            )
         if self.solver == "wcsph":
             c = self.wcsph_sound_speed
             if self.dt * c / self.h > WCSPH_CFL_MAX:

@@ -7,15 +7,14 @@ from typing import Any
 
 import torch
 
-from .scene import Scene
+from .scene import ALPHA_SUM_TOL, Scene
 
 
 class StateError(ValueError):
     """A state tensor is invalid; the message names the field and the fix."""
 
 
-ALPHA_SUM_TOL = 1e-4
-"""How far the rows of ``alpha`` may be from summing to one at the API boundary."""
+__all__ = ["ALPHA_SUM_TOL", "State", "StateError", "require_state"]
 
 
 def require_state(obj: Any, where: str) -> None:

@@ -81,6 +81,39 @@ def _check_dim(dim: int) -> None:
         raise SceneError(f"dim must be 2 or 3, got {dim!r}")
 
 
+def _check_spacing(spacing: float) -> float:
+    """``spacing`` as a float, or SceneError unless it is a positive finite length."""
+    try:
+        sp = float(spacing)
+    except (TypeError, ValueError):
+        sp = math.nan
+    if not math.isfinite(sp) or sp <= 0:
+        raise SceneError(f"spacing must be a positive finite length (m), got {spacing!r}")
+    return sp
+
+
+def _check_fits(spacing: float, extent: np.ndarray, what: str) -> None:
+    """SceneError unless the lattice of ``spacing`` puts a particle along every axis of
+    the box ``extent`` [m] (``what`` names it)."""
+    extent = np.asarray(extent, np.float64)
+    if np.any(extent < spacing * (1 - 1e-9)):
+        size = " x ".join(f"{e:g}" for e in extent)
+        raise SceneError(
+            f"spacing={spacing:g} m is larger than the {what} ({size} m), which would hold "
+            f"no particles; use spacing <= {extent.min() / 10:.3g} m (10 particles across) "
+            f"or enlarge the {what}"
+        )
+
+
+def _check_fill(fill: float, allow_empty: bool) -> float:
+    lo = "[0" if allow_empty else "(0"
+    fill = float(fill)
+    if not (0.0 <= fill <= 1.0) or (fill == 0.0 and not allow_empty):
+        raise SceneError(f"fill must be in {lo}, 1] (the filled fraction of the tank "
+                         f"height), got {fill!r}")
+    return fill
+
+
 def dam_break(
     dim: int = 2,
     densities: Sequence[float] = (1000.0, 1300.0),
@@ -101,6 +134,7 @@ def dam_break(
     _check_dim(dim)
     if spacing is None:
         spacing = 0.01 if dim == 3 else 0.01
+    spacing = _check_spacing(spacing)
     if container is None:
         container = (1.6, 0.67) if dim == 2 else (1.6, 0.67, 0.6)
     if column is None:
@@ -111,6 +145,7 @@ def dam_break(
         raise SceneError(f"container and column need {dim} components for dim={dim}")
     if np.any(column > container):
         raise SceneError("column must fit inside container")
+    _check_fits(spacing, column, "column")
     K = len(densities)
     lo = np.zeros(dim)
     x = lattice_block(lo, column, spacing)
@@ -152,9 +187,14 @@ def hydrostatic_block(
     With several densities the block is a uniform mixture (equal fractions).
     """
     _check_dim(dim)
+    spacing = _check_spacing(spacing)
     if size is None:
         size = (0.4,) * dim
     size = np.asarray(size, np.float64)
+    if size.shape != (dim,) or not np.all(size > 0):
+        raise SceneError(f"size must be {dim} positive lengths (m) for dim={dim}, got "
+                         f"{size.tolist()}")
+    _check_fits(spacing, size, "block (size)")
     K = len(densities)
     x = lattice_block(np.zeros(dim), size, spacing)
     alpha = np.full((len(x), K), 1.0 / K)
@@ -202,9 +242,12 @@ def pouring(
     from ..emitters import Emitter
 
     _check_dim(dim)
+    spacing = _check_spacing(spacing)
+    fill = _check_fill(fill, allow_empty=True)
     if tank is None:
         tank = (0.8, 0.8) if dim == 2 else (0.8, 0.5, 0.8)
     tank = np.asarray(tank, np.float64)
+    _check_fits(spacing, tank, "tank")
     lo = np.zeros(dim)
     top = tank.copy()
     top[-1] = tank[-1] * fill
@@ -252,6 +295,8 @@ def gears(
     from ..bodies import RigidBody, Rotation, gear_points
 
     _check_dim(dim)
+    spacing = _check_spacing(spacing)
+    fill = _check_fill(fill, allow_empty=False)
     if tank is None:
         tank = (1.0, 0.6) if dim == 2 else (1.0, 0.3, 0.6)
     tank = np.asarray(tank, np.float64)
@@ -259,6 +304,7 @@ def gears(
     lo = np.zeros(dim)
     top = tank.copy()
     top[-1] = tank[-1] * fill
+    _check_fits(spacing, top, "fluid layer (tank x fill)")
     x = lattice_block(lo, top, spacing)
     # layers: the heaviest phase at the bottom
     order = np.argsort(densities)[::-1]
