@@ -52,7 +52,7 @@ from .kernels import batch as k_batch
 from .kernels import dfsph as k_dfsph
 from .kernels import forces as k_forces
 from .kernels import neighbors as k_nbr
-from .scene import Scene, cubic_spline_sigma
+from .scene import Scene, check_memory, cubic_spline_sigma
 from .solver import WARM_START_SCALE, SimulationError, emit_rows
 from .state import State, require_state
 
@@ -235,6 +235,7 @@ class BatchedSolver:
     """Preallocated buffers and per-scene tables of one BatchedScene on one device."""
 
     def __init__(self, batch: BatchedScene, device: torch.device, dtype: torch.dtype) -> None:
+        check_memory(batch.scenes, device, dtype)
         self.batch, self.device, self.dtype = batch, device, dtype
         self.wp_device = wp.device_from_torch(device)
         f64 = dtype == torch.float64

@@ -489,3 +489,125 @@ class Scene:
     def phase_volume(self, alpha) -> Any:
         """Per-phase total volume ``sum_i V0 alpha_ik`` [m^D] of fractions [N, K]."""
         return self.rest_volume * alpha.sum(0)
+
+
+# -- memory ------------------------------------------------------------------------------
+
+HASH_GRID_DIMS = {2: (256, 256, 1), 3: (128, 128, 128)}
+"""Cells of the solvers' Warp hash grids (the solvers build them with these sizes)."""
+
+
+def _element_size(dtype: Any) -> int:
+    import torch
+
+    return torch.empty((), dtype=dtype or torch.float32).element_size()
+
+
+def _hash_grid_bytes(dim: int, points: int, groups: bool = False) -> int:
+    """A Warp hash grid: cell starts and ends (int32 per cell), then, once built with
+    ``points`` points, point ids and cells reserved at 1.5 x points and doubled for the
+    sort (int32), plus the 64-bit sort keys of a grouped grid."""
+    cells = int(np.prod(HASH_GRID_DIMS[dim]))
+    reserve = points * 3 // 2
+    return 2 * cells * 4 + 2 * 2 * reserve * 4 + (2 * reserve * 8 if groups else 0)
+
+
+def _rows_bytes(scene: Scene, es: int, max_neighbors: int, max_boundary: int) -> int:
+    """The per-row buffers of ``Solver.__init__`` (``t[...] = buf(...)``) for the scene's
+    capacity and boundary, and the step's input and output states."""
+    N, K, D, Nb = scene.capacity, scene.phase_count, scene.dim, scene.boundary_count
+    fluid = (
+        es * (9 * 3 + 2 * K + 8 + 9 + 2 * 3 * K + 1)  # vec3 x 9, alpha x 2, scalars x 8,
+        # tau, grad_alpha and drift, err
+        + 4 * (max_neighbors + max_boundary + 2)  # nbr, bnbr, count, bcount (int32)
+        + 4 * 3  # xf (float32 positions for the grid)
+    )
+    state = es * (3 * D + K + (1 if scene.warm_start else 0))  # x, v, accel, alpha, kappa
+    boundary = es * (2 * 3 + 1) + 4 * 3  # xb, vb, vol_b, xbf
+    return N * (fluid + 2 * state) + Nb * boundary
+
+
+def step_memory_bytes(scene: Scene, dtype: Any = None) -> int:
+    """Bytes a step of ``scene`` (without gradients) needs on its device, in ``dtype``
+    (float32 by default): the solver's preallocated buffers (rows = ``capacity``, neighbour
+    lists of ``max_neighbors`` and ``max_boundary_neighbors`` int32 each), its fluid and
+    boundary hash grids, and the step's input and output states. A step that records
+    gradients allocates its intermediates afresh each step (several times more)."""
+    es = _element_size(dtype)
+    need = _rows_bytes(scene, es, scene.max_neighbors, scene.max_boundary_neighbors)
+    need += _hash_grid_bytes(scene.dim, scene.capacity)
+    if scene.boundary_count:
+        need += _hash_grid_bytes(scene.dim, scene.boundary_count)
+    return int(need)
+
+
+def _batch_memory_bytes(scenes: tuple, dtype: Any) -> int:
+    """The batched solver's need: every scene's rows (neighbour lists as wide as the
+    widest scene's) and one pair of grouped hash grids for all of them."""
+    es = _element_size(dtype)
+    mn = max(sc.max_neighbors for sc in scenes)
+    mbn = max(sc.max_boundary_neighbors for sc in scenes)
+    need = sum(_rows_bytes(sc, es, mn, mbn) for sc in scenes)
+    n = sum(sc.capacity for sc in scenes)
+    nb = sum(sc.boundary_count for sc in scenes)
+    need += 4 * 3 * n + 4 * nb  # scene ids, live flags, grid groups; boundary scene ids
+    need += _hash_grid_bytes(scenes[0].dim, n, groups=True)
+    if nb:
+        need += _hash_grid_bytes(scenes[0].dim, nb, groups=True)
+    return int(need)
+
+
+def available_memory_bytes(device: Any) -> int | None:
+    """Bytes free for new tensors on ``device``: on CUDA the driver's free memory plus what
+    PyTorch's caching allocator holds unused; on the CPU the kernel's MemAvailable (psutil
+    where installed, else /proc/meminfo); None where unknown (then nothing is checked)."""
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(dev)
+        return int(free + torch.cuda.memory_reserved(dev) - torch.cuda.memory_allocated(dev))
+    if dev.type != "cpu":
+        return None
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except ImportError:
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(scene: Scene | Any, device: Any, dtype: Any = None) -> tuple[int, int | None]:
+    """Raise SceneError if a step of ``scene`` (or of the batch of a sequence of scenes)
+    cannot fit the memory available on ``device``; returns (needed, available) bytes
+    (available None: unknown, not checked). See :func:`step_memory_bytes`."""
+    single = isinstance(scene, Scene)
+    scenes = (scene,) if single else tuple(scene)
+    need = step_memory_bytes(scene, dtype) if single else _batch_memory_bytes(scenes, dtype)
+    avail = available_memory_bytes(device)
+    if avail is not None and need > avail:
+        import torch
+
+        gib = 2.0**30
+        rows = sum(sc.capacity for sc in scenes)
+        what = scenes[0].name if single else f"a batch of {len(scenes)} scenes"
+        fix = "use a coarser spacing (memory scales as spacing^-dim)"
+        if (dtype or torch.float32) == torch.float64:
+            fix += ", float32 instead of float64"
+        fix += ", a smaller domain (fewer particles or a smaller capacity)"
+        if not single:
+            fix += ", fewer scenes per batch"
+        raise SceneError(
+            f"{what}: a step of {rows} particles ({scenes[0].dim}D, "
+            f"{dtype or torch.float32}) needs about {need / gib:.2f} GiB on {device} but "
+            f"only {avail / gib:.2f} GiB is available; {fix}, or a device with more memory"
+        )
+    return need, avail

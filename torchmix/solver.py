@@ -36,7 +36,7 @@ from .kernels import iisph as k_iisph
 from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import wcsph as k_wcsph
-from .scene import Scene, cubic_spline_sigma
+from .scene import Scene, check_memory, cubic_spline_sigma
 from .state import State, require_state
 
 __all__ = ["step", "rollout", "Simulator", "SimulationError", "Solver", "Params"]
@@ -133,6 +133,7 @@ class Solver:
     """
 
     def __init__(self, scene: Scene, device: torch.device, dtype: torch.dtype) -> None:
+        check_memory(scene, device, dtype)
         self.scene = scene
         self.device = device
         self.dtype = dtype
