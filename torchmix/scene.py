@@ -100,7 +100,8 @@ def _integer(name: str, val: Any, lo: int) -> int:
     """``val`` as an int >= lo, or SceneError naming ``name``."""
     if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or int(val) < lo:
         kind = "a non-negative integer" if lo == 0 else f"an integer >= {lo}"
-        raise SceneError(f"{name} must be {kind}, got {val!r}")
+        raise SceneError(f"{name} must be {kind}, got {val!r}; pass an int or leave {name} "
+                         "unset for its default")
     return int(val)
 
 
