@@ -14,14 +14,14 @@ from torchmix.solver import Solver
 
 CPU = torch.device("cpu")
 
-# measured in a fresh process: resident memory before the initial state and after one
+# measured in a fresh process: anonymous resident memory before the initial state and after one
 # step (solver buffers, hash grids, input and output states), the kernels loaded before
 MEASURE = """
-import gc, os, torch, torchmix as tm
+import gc, torch, torchmix as tm
 from torchmix.scene import step_memory_bytes
-def rss():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+def rss():  # anonymous resident memory: file pages (libraries) evicted under load do not count
+    with open("/proc/self/status") as f:
+        return next(int(ln.split()[1]) * 1024 for ln in f if ln.startswith("RssAnon:"))
 tm.step(tm.scenes.dam_break(dim=2, spacing=0.1).initial_state())
 sc = tm.scenes.dam_break(dim=2, spacing=0.0025)
 gc.collect()
@@ -33,7 +33,7 @@ print(rss() - r0, step_memory_bytes(sc, torch.float32))
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm")
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
 def test_estimate_matches_a_measured_step():
     out = subprocess.run([sys.executable, "-c", MEASURE], capture_output=True, text=True,
                          check=True, timeout=300)
