@@ -27,10 +27,10 @@ def _three_2d(**kw):
     return [a, b, c]
 
 
-def _run_both(scs, steps, dtype):
+def _run_both(scs, steps, dtype, device):
     batch = tb.BatchedScene.from_scenes(scs)
-    bs = batch.initial_state(dtype=dtype)
-    alone = [sc.initial_state(dtype=dtype) for sc in scs]
+    bs = batch.initial_state(device=device, dtype=dtype)
+    alone = [sc.initial_state(device=device, dtype=dtype) for sc in scs]
     for _ in range(steps):
         bs = tb.step(bs)
         alone = [tm.step(s) for s in alone]
@@ -48,9 +48,9 @@ def _assert_same(bs, alone, tol):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_batch_matches_alone_2d(dtype):
+def test_batch_matches_alone_2d(dtype, device):
     scs = _three_2d()
-    bs, alone = _run_both(scs, 25, dtype)
+    bs, alone = _run_both(scs, 25, dtype, device)
     # the batched kernels evaluate the same expressions on the same neighbour lists
     # (grouped hash grid): bitwise equal in both precisions
     _assert_same(bs, alone, 0.0)
@@ -60,10 +60,10 @@ def test_batch_matches_alone_2d(dtype):
     assert bs.split()[2].alpha.shape[1] == 1
 
 
-def test_batch_padded_phases_stay_zero_and_volume_per_scene():
+def test_batch_padded_phases_stay_zero_and_volume_per_scene(device):
     scs = _three_2d()
     batch = tb.BatchedScene.from_scenes(scs)
-    bs = batch.initial_state(dtype=torch.float64)
+    bs = batch.initial_state(device=device, dtype=torch.float64)
     vol0 = [s.phase_volume() for s in bs.split()]
     bs = tb.rollout(bs, 30)
     assert torch.isfinite(bs.alpha).all()
@@ -75,49 +75,50 @@ def test_batch_padded_phases_stay_zero_and_volume_per_scene():
         assert rel < 1e-9
 
 
-def test_batch_warm_start_matches_alone():
+def test_batch_warm_start_matches_alone(device):
     scs = _three_2d(warm_start=True)
-    bs, alone = _run_both(scs, 15, torch.float64)
+    bs, alone = _run_both(scs, 15, torch.float64, device)
     _assert_same(bs, alone, 0.0)
     for s, o in zip(alone, bs.split(), strict=True):
         assert torch.equal(s.kappa, o.kappa)
 
 
-def test_batch_3d():
+def test_batch_3d(device):
     a = scenes.dam_break(3, densities=(1000.0, 1400.0), spacing=0.06, container=(0.5, 0.3, 0.3),
                          column=(0.24, 0.24, 0.24), Cm=0.002, Dm=2e-4)
     b = scenes.hydrostatic_block(3, densities=(900.0, 1100.0, 1300.0), spacing=0.06,
                                  size=(0.24, 0.24, 0.3), dt=a.dt, Cm=0.001, viscosity=0.04)
-    bs, alone = _run_both([a, b], 8, torch.float32)
+    bs, alone = _run_both([a, b], 8, torch.float32, device)
     _assert_same(bs, alone, 0.0)
 
 
-def test_batch_with_moving_body():
+def test_batch_with_moving_body(device):
     g = scenes.gears(2, spacing=0.04, tank=(0.8, 0.5), omega=4.0)
     d = scenes.dam_break(2, densities=(1000.0, 1200.0), spacing=0.04, container=(0.6, 0.5),
                          column=(0.3, 0.3), dt=g.dt, Cm=0.002)
-    bs, alone = _run_both([d, g, d], 12, torch.float64)
+    bs, alone = _run_both([d, g, d], 12, torch.float64, device)
     _assert_same(bs, alone, 0.0)
     assert bs.batch.scenes[0] is bs.batch.scenes[2]
 
 
-def _rollout_graphs(monkeypatch, scs, steps, graphs):
+def _rollout_graphs(monkeypatch, scs, steps, graphs, device):
     monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
     batch = tb.BatchedScene.from_scenes(scs)
-    bs = tb.rollout(batch.initial_state(dtype=torch.float64), steps)
-    return bs, tb._solver_for(batch, torch.device("cpu"), torch.float64)
+    bs = tb.rollout(batch.initial_state(device=device, dtype=torch.float64), steps)
+    return bs, tb._solver_for(batch, device, torch.float64)
 
 
 @pytest.mark.parametrize("warm", [False, True])
-def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm):
-    """The pressure solves captured as Warp graphs (device-side loop, CPU capture here)
-    give the floats and iteration counts of the eager solves, moving bodies included."""
+def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm, device):
+    """The pressure solves captured as Warp graphs (device-side loop: a Warp CPU capture
+    on the CPU, a CUDA graph with a conditional while node on CUDA) give the floats and
+    iteration counts of the eager solves, moving bodies included."""
     g = scenes.gears(2, spacing=0.04, tank=(0.8, 0.5), omega=4.0, warm_start=warm)
     d = scenes.dam_break(2, densities=(1000.0, 1200.0, 1500.0), spacing=0.04,
                          container=(0.6, 0.5), column=(0.3, 0.3), dt=g.dt, Cm=0.002,
                          warm_start=warm)
-    a, sa = _rollout_graphs(monkeypatch, [d, g], 10, True)
-    b, sb = _rollout_graphs(monkeypatch, [d, g], 10, False)
+    a, sa = _rollout_graphs(monkeypatch, [d, g], 10, True, device)
+    b, sb = _rollout_graphs(monkeypatch, [d, g], 10, False, device)
     assert set(sa._graphs) == {("divergence", 0), ("density", int(warm))}  # captured, and used
     assert not sb._graphs
     for name in ("x", "v", "alpha", "accel") + (("kappa",) if warm else ()):
@@ -127,10 +128,10 @@ def test_batch_graphs_replay_the_eager_solve(monkeypatch, warm):
 
 
 @pytest.mark.parametrize("graphs", [False, True])
-def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs):
+def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs, device):
     monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
     batch = tb.BatchedScene.from_scenes(_three_2d())
-    bs = tb.rollout(batch.initial_state(), 2)  # (graphs: captured by now)
+    bs = tb.rollout(batch.initial_state(device=device), 2)  # (graphs: captured by now)
     v = bs.v.clone()
     v[batch.rows(1).start + 5] = float("inf")  # (a NaN velocity gives error max(NaN, 0) = 0)
     bad = tb.BatchedState(x=bs.x, v=v, alpha=bs.alpha, accel=bs.accel, t=bs.t, batch=batch)
@@ -142,7 +143,7 @@ def test_batch_nonfinite_pressure_solve_names_the_scene(monkeypatch, graphs):
 
 
 @pytest.mark.parametrize(("dtype", "warm"), [(torch.float64, True), (torch.float32, False)])
-def test_batch_with_emitters_matches_alone(dtype, warm):
+def test_batch_with_emitters_matches_alone(dtype, warm, device):
     """Pouring scenes in a batch: their unfilled rows are no one's neighbours and pass
     through, the emitters fill them at the steps they would alone; bitwise as alone."""
     p = scenes.pouring(2, spacing=SP, warm_start=warm)
@@ -151,10 +152,10 @@ def test_batch_with_emitters_matches_alone(dtype, warm):
                          container=(1.0, 0.6), column=(0.4, 0.4), dt=p.dt, warm_start=warm)
     scs = [p, d, p2]
     batch = tb.BatchedScene.from_scenes(scs)
-    b0 = batch.initial_state(dtype=dtype)
+    b0 = batch.initial_state(device=device, dtype=dtype)
     n0 = b0.active
     assert n0[0] < p.capacity and n0[1] == d.capacity
-    bs, alone = _run_both(scs, 90, dtype)
+    bs, alone = _run_both(scs, 90, dtype, device)
     assert bs.active[0] > n0[0] and bs.active[2] > n0[2]  # the emitters ran
     _assert_same(bs, alone, 0.0)
     for s, o in zip(alone, bs.split(), strict=True):
@@ -162,16 +163,17 @@ def test_batch_with_emitters_matches_alone(dtype, warm):
         if warm:
             assert torch.equal(s.kappa, o.kappa)
     moved = bs.to(torch.device("cpu"))  # (the generator reads frames this way)
+    assert moved.x.device.type == "cpu"
     assert moved.active == bs.active and moved.info == bs.info
     for s, o in zip(moved.split(), bs.split(), strict=True):
-        assert s.active_count == o.active_count and torch.equal(s.x, o.x)
+        assert s.active_count == o.active_count and torch.equal(s.x, o.x.cpu())
         assert (s.kappa is None) == (not warm)
     # the unfilled rows passed through untouched (parked where the scene put them)
     r = slice(batch.starts[0] + bs.active[0], batch.rows(0).stop)
     assert torch.equal(bs.x[r], b0.x[r]) and torch.equal(bs.v[r], b0.v[r])
 
 
-def test_batch_launches_do_not_grow_with_b(monkeypatch):
+def test_batch_launches_do_not_grow_with_b(monkeypatch, device):
     """One step of B scenes issues the same kernel launches whatever B (the pressure
     iterations of the slowest scene)."""
     import torchmix.ops as ops
@@ -187,7 +189,7 @@ def test_batch_launches_do_not_grow_with_b(monkeypatch):
     monkeypatch.setattr(ops, "launch", counting)
     for B in (1, 4, 8):
         batch = tb.BatchedScene.from_scenes([scs[1]] * B)
-        bs = batch.initial_state()
+        bs = batch.initial_state(device=device)
         counts.append(0)
         bs = tb.step(bs)
     assert counts[0] == counts[1] == counts[2]
@@ -201,10 +203,10 @@ def test_batch_errors():
         tb.BatchedScene.from_scenes([a, b.replace(solver="iisph")])
 
 
-def test_batch_health_names_the_scene():
+def test_batch_health_names_the_scene(device):
     a, b, c = _three_2d()
     batch = tb.BatchedScene.from_scenes([a, b, c])
-    bs = batch.initial_state()
+    bs = batch.initial_state(device=device)
     x = bs.x.clone()
     r = batch.rows(1)
     x[r.start:r.start + 3, 0] += 10.0  # three particles of scene 1 outside its domain
@@ -214,18 +216,19 @@ def test_batch_health_names_the_scene():
     assert err.value.scenes == [1]
 
 
-def test_batch_stack_of_later_states():
+def test_batch_stack_of_later_states(device):
     """A batch can be stacked from states that are not initial (e.g. after some steps
     alone), and each scene's bodies/time are its own."""
     scs = _three_2d()
-    s0 = [tm.rollout(sc.initial_state(dtype=torch.float64), k)[0]
+    s0 = [tm.rollout(sc.initial_state(device=device, dtype=torch.float64), k)[0]
           for sc, k in zip(scs, (0, 3, 5), strict=True)]
     batch = tb.BatchedScene.from_scenes(scs)
     bs = batch.stack(s0)
     bs = tb.rollout(bs, 5)
     alone = [tm.rollout(s, 5)[0] for s in s0]
     _assert_same(bs, alone, 0.0)
-    assert np.allclose(bs.t.numpy(), [float(s.t) for s in alone])
+    assert bs.x.device == device
+    assert np.allclose(bs.t.cpu().numpy(), [float(s.t) for s in alone])
 
 
 class _Capture:
@@ -238,7 +241,7 @@ class _Capture:
 
 
 @pytest.mark.parametrize("recipe", ["quickstart", "stir2d"])
-def test_datagen_simulate_batch_into_matches_simulate_into(recipe):
+def test_datagen_simulate_batch_into_matches_simulate_into(recipe, device):
     from datagen import generator
     from datagen.recipe import load_recipe
 
@@ -247,10 +250,10 @@ def test_datagen_simulate_batch_into_matches_simulate_into(recipe):
     alone = []
     for s in samples:
         cap = _Capture()
-        diag = generator.simulate_into(s, cap, 3, 2, "cpu")
+        diag = generator.simulate_into(s, cap, 3, 2, str(device))
         alone.append((cap, diag))
     caps = [_Capture() for _ in samples]
-    res = generator.simulate_batch_into(samples, caps, 3, 2, "cpu")
+    res = generator.simulate_batch_into(samples, caps, 3, 2, str(device))
     for (cap, diag), cb, rb in zip(alone, caps, res, strict=True):
         assert rb == diag
         assert len(cb.frames) == len(cap.frames) == 3
@@ -259,7 +262,7 @@ def test_datagen_simulate_batch_into_matches_simulate_into(recipe):
                 assert (u is None and w is None) or np.array_equal(u, w)
 
 
-def test_datagen_batch_drops_a_failing_scene():
+def test_datagen_batch_drops_a_failing_scene(device):
     from datagen import generator
     from datagen.recipe import load_recipe
 
@@ -270,10 +273,10 @@ def test_datagen_batch_drops_a_failing_scene():
     v[:5, 0] = 200.0  # leaves the domain within a step
     samples[1] = dataclasses.replace(bad, initial_velocity=v)
     caps = [_Capture() for _ in samples]
-    res = generator.simulate_batch_into(samples, caps, 3, 2, "cpu")
+    res = generator.simulate_batch_into(samples, caps, 3, 2, str(device))
     assert isinstance(res[1], Exception)
     ok = _Capture()
-    assert res[0] == generator.simulate_into(samples[0], ok, 3, 2, "cpu")
+    assert res[0] == generator.simulate_into(samples[0], ok, 3, 2, str(device))
     assert all(np.array_equal(a[0], b[0]) for a, b in zip(ok.frames, caps[0].frames,
                                                             strict=True))
     assert isinstance(res[2], dict)

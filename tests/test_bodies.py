@@ -21,43 +21,45 @@ def paddle_scene(omega, start=0.0, stop=math.inf):
                         initial_alpha=base.initial_alpha[keep]), pts
 
 
-def test_rotation_moves_as_prescribed():
+def test_rotation_moves_as_prescribed(device):
     scene, pts = paddle_scene(omega=6.0, start=0.1, stop=0.3)
     c = np.array([0.2, 0.15])
     for t, theta in [(0.0, 0.0), (0.2, 0.6), (0.5, 1.2)]:
-        x, v, kind = scene.boundary_state(t, dtype=torch.float64)
-        xm = x[kind == 2].numpy()
+        x, v, kind = scene.boundary_state(t, device=device, dtype=torch.float64)
+        assert x.device == v.device == device
+        xm = x[kind == 2].cpu().numpy()
         R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
         np.testing.assert_allclose(xm, (pts - c) @ R.T + c, atol=1e-12)
-        speed = v[kind == 2].norm(dim=1).numpy()
+        speed = v[kind == 2].norm(dim=1).cpu().numpy()
         r = np.linalg.norm(xm - c, axis=1)
         expect = 6.0 * r if 0.1 <= t < 0.3 else 0.0 * r
         np.testing.assert_allclose(speed, expect, atol=1e-12)
 
 
-def test_translation_path_and_velocity():
+def test_translation_path_and_velocity(device):
     body = RigidBody(np.zeros((1, 2)), Translation((0.0, 1.0, 2.0), ((0, 0), (1, 0), (1, 2))),
                      support=0.04)
-    x, v = body.evaluate(torch.tensor(1.5, dtype=torch.float64), torch.float64)
-    np.testing.assert_allclose(x[0, :2].numpy(), [1.0, 1.0])
-    np.testing.assert_allclose(v[0, :2].numpy(), [0.0, 2.0])
-    x, v = body.evaluate(torch.tensor(3.0, dtype=torch.float64), torch.float64)
-    np.testing.assert_allclose(x[0, :2].numpy(), [1.0, 2.0])
+    x, v = body.evaluate(torch.tensor(1.5, dtype=torch.float64, device=device), torch.float64)
+    assert x.device == v.device == device
+    np.testing.assert_allclose(x[0, :2].cpu().numpy(), [1.0, 1.0])
+    np.testing.assert_allclose(v[0, :2].cpu().numpy(), [0.0, 2.0])
+    x, v = body.evaluate(torch.tensor(3.0, dtype=torch.float64, device=device), torch.float64)
+    np.testing.assert_allclose(x[0, :2].cpu().numpy(), [1.0, 2.0])
     assert float(v.abs().max()) == 0.0
 
 
-def kinetic(scene, steps):
-    s = scene.initial_state()
+def kinetic(scene, steps, device):
+    s = scene.initial_state(device=device)
     for _ in range(steps):
         s = tm.step(s)
     return float((s.v ** 2).sum()), s
 
 
-def test_rotating_paddle_pushes_fluid():
+def test_rotating_paddle_pushes_fluid(device):
     still, _ = paddle_scene(omega=0.0)
     moving, _ = paddle_scene(omega=6.0)
-    e_still, _ = kinetic(still, 80)
-    e_move, s = kinetic(moving, 80)
+    e_still, _ = kinetic(still, 80, device)
+    e_move, s = kinetic(moving, 80, device)
     assert e_move > 5 * e_still
     assert s.info["density_error"] <= moving.tol_density
 
@@ -79,12 +81,12 @@ def test_bad_motion_rejected():
         Translation((0.0, 0.0), ((0, 0), (1, 1)))
 
 
-def test_rotation_ramp_is_smooth():
+def test_rotation_ramp_is_smooth(device):
     rot = Rotation(center=(0.0, 0.0), omega=2.0, start=0.0, stop=1.0, ramp=0.2)
-    x0 = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+    x0 = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64, device=device)
     speeds, angles = [], []
     for t in np.linspace(0, 1.2, 121):
-        x, v = rot.evaluate(x0, torch.tensor(t, dtype=torch.float64))
+        x, v = rot.evaluate(x0, torch.tensor(t, dtype=torch.float64, device=device))
         speeds.append(float(v.norm()))
         angles.append(math.atan2(float(x[0, 1]), float(x[0, 0])))
     speeds = np.array(speeds)
@@ -94,7 +96,7 @@ def test_rotation_ramp_is_smooth():
     assert abs(angles[-1] - 2.0 * 0.8) < 1e-9
 
 
-def test_motion_constants_made_once_per_device():
+def test_motion_constants_made_once_per_device(device):
     """Rotation and Translation build their constant tensors once per device and dtype
     (a host-to-CUDA copy every step would wait for the stream); later steps reuse them,
     and two motions with other values get their own."""
@@ -104,18 +106,19 @@ def test_motion_constants_made_once_per_device():
                     support=0.04)
     tr = RigidBody(np.zeros((1, 2)), Translation((0.0, 1.0), ((0, 0), (1, 0))), support=0.04)
     for body in (rot, tr):
-        body.evaluate(torch.tensor(0.1, dtype=torch.float64), torch.float64)
+        body.evaluate(torch.tensor(0.1, dtype=torch.float64, device=device), torch.float64)
     made = len(bodies._CONSTS)
     for k in range(5):
-        t = torch.tensor(0.2 + 0.1 * k, dtype=torch.float64)
+        t = torch.tensor(0.2 + 0.1 * k, dtype=torch.float64, device=device)
         x, _ = rot.evaluate(t, torch.float64)
         theta = 2.0 * float(t)
         expect = [0.2 + 0.1 * math.cos(theta), 0.1 + 0.1 * math.sin(theta)]
-        np.testing.assert_allclose(x[0, :2].numpy(), expect, atol=1e-12)
+        assert x.device == device
+        np.testing.assert_allclose(x[0, :2].cpu().numpy(), expect, atol=1e-12)
         tr.evaluate(t, torch.float64)
     assert len(bodies._CONSTS) == made
     other = RigidBody(np.array([[0.3, 0.1]]), Rotation(center=(0.25, 0.1), omega=2.0),
                       support=0.04)
-    x, _ = other.evaluate(torch.tensor(0.0, dtype=torch.float64), torch.float64)
-    np.testing.assert_allclose(x[0, :2].numpy(), [0.3, 0.1], atol=1e-12)
+    x, _ = other.evaluate(torch.tensor(0.0, dtype=torch.float64, device=device), torch.float64)
+    np.testing.assert_allclose(x[0, :2].cpu().numpy(), [0.3, 0.1], atol=1e-12)
     assert len(bodies._CONSTS) == made + 1

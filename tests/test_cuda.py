@@ -91,9 +91,10 @@ def test_cuda_batch_matches_alone():
 
 @requires_cuda
 def test_cuda_batch_graphs_equal_eager(monkeypatch):
-    """The batched pressure solves as CUDA graphs with a conditional while node and the
-    body motions as a torch CUDA graph (``USE_GRAPHS = True``) replay the eager step:
-    same floats, same iterations (warm start, a rotating gear)."""
+    """The whole step as one CUDA graph (its pressure solves conditional while nodes; the
+    default), the solves alone as graphs (``STEP_GRAPHS = False``) and the body motions
+    as a torch CUDA graph replay the eager step: same floats, same iterations (warm
+    start, a rotating gear)."""
     from test_batch import _three_2d
 
     from torchmix import batch as tb
@@ -103,8 +104,9 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
     dam = scenes.dam_break(2, densities=(1000.0, 1200.0), spacing=0.04, container=(0.6, 0.5),
                            column=(0.3, 0.3), dt=gear.dt, Cm=0.002, warm_start=True)
 
-    def run(graphs, scs):
+    def run(graphs, scs, step_graphs=True):
         monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
+        monkeypatch.setattr(engine, "STEP_GRAPHS", step_graphs)
         batch = tb.BatchedScene.from_scenes(scs)
         bs = tb.rollout(batch.initial_state(device="cuda", dtype=torch.float64), 12)
         return bs, tb._solver_for(batch, torch.device("cuda", torch.cuda.current_device()),
@@ -112,14 +114,17 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
 
     for group in (_three_2d(warm_start=True), [gear, dam]):
         a, sa = run(True, group)
+        c, sc = run(True, group, step_graphs=False)
         b, sb = run(False, group)
-        assert set(sa._graphs) == {("div", 0), ("den", 1)} and not sb._graphs
+        assert set(sa._graphs) == {("step", True)} and not sb._graphs
+        assert set(sc._graphs) == {("divergence", 0), ("density", 1)}
         assert (sa._body_graph is not None) == (group[0] is gear)  # captured where bodies
-        for name in ("x", "v", "alpha", "accel", "kappa"):
-            d = (getattr(a, name) - getattr(b, name)).abs().max().item()
-            assert d <= 1e-12, f"{name} differs by {d}"
-        assert [i["density_iterations"] for i in a.info] == \
-            [i["density_iterations"] for i in b.info]
+        for o in (a, c):
+            for name in ("x", "v", "alpha", "accel", "kappa"):
+                d = (getattr(o, name) - getattr(b, name)).abs().max().item()
+                assert d <= 1e-12, f"{name} differs by {d}"
+            assert [i["density_iterations"] for i in o.info] == \
+                [i["density_iterations"] for i in b.info]
 
 
 @requires_cuda

@@ -26,13 +26,13 @@ def pour_scene(capacity=None, stop=0.2):
     return scene, em
 
 
-def test_emitter_adds_expected_particles():
+def test_emitter_adds_expected_particles(device):
     scene, em = pour_scene()
     per_layer = len(em.layer(scene.spacing))
     assert per_layer == 3  # |offset| <= 0.03 m at 0.02 m spacing: -0.02, 0, 0.02
     layers = math.ceil(0.2 / (scene.spacing / em.speed) - 1e-9)
     assert scene.capacity == scene.particle_count + layers * per_layer
-    s = scene.initial_state()
+    s = scene.initial_state(device=device)
     n0 = s.active_count
     v0 = s.phase_volume()
     steps = int(math.ceil(0.3 / scene.dt))
@@ -40,7 +40,8 @@ def test_emitter_adds_expected_particles():
         s = tm.step(s)
     assert s.active_count == n0 + layers * per_layer == scene.capacity
     new = slice(n0, s.active_count)
-    torch.testing.assert_close(s.alpha[new].sum(1), torch.ones(s.active_count - n0))
+    torch.testing.assert_close(s.alpha[new].sum(1), torch.ones(s.active_count - n0,
+                                                             device=device))
     # the emitted (red) volume arrived on top of the conserved blue volume
     vol = s.phase_volume()
     V0 = scene.rest_volume
@@ -49,20 +50,20 @@ def test_emitter_adds_expected_particles():
     assert float(s.x[new, 1].max()) < 0.35  # they flowed down out of the emitter
 
 
-def test_capacity_overflow_raises():
+def test_capacity_overflow_raises(device):
     scene, em = pour_scene(capacity=None)
     small = scene.replace(capacity=scene.particle_count + 4)
-    s = small.initial_state()
+    s = small.initial_state(device=device)
     with pytest.raises(tm.SimulationError, match=r"capacity"):
         for _ in range(200):
             s = tm.step(s)
 
 
-def test_infinite_emitter_needs_capacity():
+def test_infinite_emitter_needs_capacity(device):
     with pytest.raises(tm.SceneError, match=r"capacity"):
         pour_scene(stop=math.inf)
     scene, _ = pour_scene(capacity=2000, stop=math.inf)
-    assert scene.initial_state().x.shape[0] == 2000
+    assert scene.initial_state(device=device).x.shape[0] == 2000
 
 
 def test_bad_emitter():

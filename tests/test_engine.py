@@ -4,6 +4,7 @@ and gradients through batched steps."""
 
 import pytest
 import torch
+from conftest import cpu_only
 from make_engine_reference import STEPS, cases
 from make_engine_reference import run as reference_run
 
@@ -15,6 +16,9 @@ REFERENCE = torch.load(__import__("pathlib").Path(__file__).parent / "data"
                        / "engine_reference.pt")
 
 
+@cpu_only("tests/data/engine_reference.pt was computed on the CPU (bitwise floats are "
+          "per device); on the GPU host scripts/compare-engine.py compares the same cases "
+          "with a reference the code before the engine made on that GPU")
 @pytest.mark.parametrize("name,scene,dtype", cases(), ids=[c[0] for c in cases()])
 def test_engine_reproduces_the_step_before_it(name, scene, dtype):
     """Every solver x mixture model (float32, float64), warm start, 3D, an emitter and a
@@ -52,11 +56,11 @@ def _three(solver, mixture_name, **kw):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("mixture_name", mixture.names())
 @pytest.mark.parametrize("solver", pressure.names())
-def test_every_solver_and_mixture_batched_equals_alone(solver, mixture_name, dtype):
+def test_every_solver_and_mixture_batched_equals_alone(solver, mixture_name, dtype, device):
     scs = _three(solver, mixture_name)
     batch = tb.BatchedScene.from_scenes(scs)
-    bs = batch.initial_state(dtype=dtype)
-    alone = [sc.initial_state(dtype=dtype) for sc in scs]
+    bs = batch.initial_state(device=device, dtype=dtype)
+    alone = [sc.initial_state(device=device, dtype=dtype) for sc in scs]
     for _ in range(8):
         bs = tb.step(bs)
         alone = [tm.step(s) for s in alone]
@@ -87,7 +91,7 @@ def test_strategies_are_registered_by_name():
 F64 = torch.float64
 
 
-def _tiny_batch(solver="dfsph", device="cpu"):
+def _tiny_batch(device, solver="dfsph"):
     opts = dict(Cm=0.02, Dm=0.002, solver=solver, tol_density=0.0, tol_divergence=0.0,
                 min_iterations=1, max_iterations=3, spacing=0.08)
     a = scenes.dam_break(2, densities=(1000.0, 1300.0), **opts)
@@ -123,9 +127,10 @@ def _batched_fn(batch, bs, steps, **kw):
 @pytest.mark.parametrize("steps,kw", [(1, {}), (2, {"checkpoint": True}),
                                       (2, {"checkpoint": True,
                                            "pressure_gradient": "recompute"})])
-def test_batched_gradcheck(steps, kw, device="cpu"):
+def test_batched_gradcheck(steps, kw, device):
     """Per-scene state (a velocity shift per scene) and per-scene parameters (densities,
-    Cm, viscosity) through batched steps, unrolled and checkpointed, in float64."""
+    Cm, viscosity) through batched steps, unrolled and checkpointed, in float64.
+    (tests/test_cuda.py calls it with ``device="cuda"``.)"""
     batch, bs = _tiny_batch(device=device)
     sim = tb.Simulator(batch)
     inputs = [torch.tensor([[0.01, -0.02], [0.03, 0.01]], dtype=F64),
@@ -136,16 +141,19 @@ def test_batched_gradcheck(steps, kw, device="cpu"):
     # nondet_tol: on CUDA the adjoints add pair gradients with atomics of varying order
     assert torch.autograd.gradcheck(_batched_fn(batch, bs, steps, **kw), inputs, eps=1e-6,
                                     atol=1e-6, rtol=1e-4, fast_mode=True,
-                                    nondet_tol=1e-10 if device != "cpu" else 0.0)
+                                    nondet_tol=1e-10 if torch.device(device).type != "cpu"
+                                    else 0.0)
 
 
-def test_batched_gradients_equal_the_scenes_alone():
+def test_batched_gradients_equal_the_scenes_alone(device):
     """d loss / d (each scene's parameters) through a batched rollout equals each scene's
     own Simulator gradient (a scene's rows never meet another's), to round-off."""
-    batch, bs = _tiny_batch()
+    batch, bs = _tiny_batch(device)
     sim = tb.Simulator(batch)
     out = sim(bs, steps=2)
     (out.x[:, 1].sum() + out.alpha[:, 0].sum()).backward()
+    for p in (sim.densities, sim.Cm, sim.gravity):  # (a lost gradient would be 0 alone too)
+        assert p.grad.abs().min() > 0
     for b, st in enumerate(bs.split()):
         one = tm.Simulator(batch.scenes[b])
         o = one(st.replace(x=st.x.detach(), v=st.v.detach(), alpha=st.alpha.detach()), steps=2)

@@ -1,4 +1,4 @@
-"""IISPH, WCSPH and the Ren et al. 2014 baseline next to DFSPH (CPU)."""
+"""IISPH, WCSPH and the Ren et al. 2014 baseline next to DFSPH (on the test device)."""
 
 import math
 
@@ -7,8 +7,8 @@ import pytest
 import torchmix as tm
 
 
-def run_for(scene, seconds):
-    s = scene.initial_state()
+def run_for(scene, seconds, device):
+    s = scene.initial_state(device=device)
     s0 = s
     for _ in range(int(round(seconds / scene.dt))):
         s = tm.step(s)
@@ -16,10 +16,10 @@ def run_for(scene, seconds):
 
 
 @pytest.mark.parametrize("solver", ["dfsph", "iisph", "wcsph"])
-def test_hydrostatic_block_rests_with_every_solver(solver):
+def test_hydrostatic_block_rests_with_every_solver(solver, device):
     scene = tm.scenes.hydrostatic_block(dim=2, spacing=0.025, size=(0.25, 0.25), solver=solver,
                                         viscosity=0.05)
-    _, s = run_for(scene, 0.5)
+    _, s = run_for(scene, 0.5, device)
     H = 0.25
     assert float(s.v.norm(dim=1).max()) < 0.05 * math.sqrt(2 * 9.81 * H)
     # incompressible solvers meet their tolerance; WCSPH its target compression
@@ -33,9 +33,9 @@ def small_dam(solver, mixture="dfmm", **kw):
                                solver=solver, mixture=mixture, **kw)
 
 
-def test_iisph_and_dfsph_agree_on_a_dam_break():
-    _, a = run_for(small_dam("dfsph"), 0.3)
-    _, b = run_for(small_dam("iisph"), 0.3)
+def test_iisph_and_dfsph_agree_on_a_dam_break(device):
+    _, a = run_for(small_dam("dfsph"), 0.3, device)
+    _, b = run_for(small_dam("iisph"), 0.3, device)
     front_a, front_b = float(a.x[:, 0].max()), float(b.x[:, 0].max())
     assert abs(front_a - front_b) < 0.05 * 0.3 + 2 * 0.02  # a few spacings
     assert a.info["density_error"] <= 1e-3 and b.info["density_error"] <= 1e-3
@@ -43,11 +43,11 @@ def test_iisph_and_dfsph_agree_on_a_dam_break():
     assert float((a.x.mean(0) - b.x.mean(0)).norm()) < 0.02
 
 
-def test_ren2014_loses_phase_volume_dfmm_does_not():
+def test_ren2014_loses_phase_volume_dfmm_does_not(device):
     """The paper's point (Fig. 4): the mass-weighted baseline does not conserve phases."""
-    s0, ren = run_for(small_dam("wcsph", "ren2014"), 0.6)
+    s0, ren = run_for(small_dam("wcsph", "ren2014"), 0.6, device)
     drift_ren = ((ren.phase_volume() - s0.phase_volume()) / s0.phase_volume()).abs().max()
-    s0, ours = run_for(small_dam("wcsph", "dfmm"), 0.6)
+    s0, ours = run_for(small_dam("wcsph", "dfmm"), 0.6, device)
     drift_ours = ((ours.phase_volume() - s0.phase_volume()) / s0.phase_volume()).abs().max()
     assert drift_ren.item() > 1e-3, drift_ren
     assert drift_ours.item() < 1e-5, drift_ours

@@ -29,11 +29,11 @@ def run(s, steps):
 
 
 @pytest.fixture(scope="module")
-def dam_runs():
+def dam_runs(device):
     out = {}
     for warm in (False, True):
         scene = dam(warm)
-        s0 = scene.initial_state()
+        s0 = scene.initial_state(device=device)
         errs = []
         s, its = s0, []
         for _ in range(250):
@@ -68,13 +68,13 @@ def test_warm_start_conserves_phase_volume_and_matches_the_cold_flow(dam_runs):
     assert com < 0.5 * s.scene.spacing, com
 
 
-def test_hydrostatic_block_rests_with_warm_start():
+def test_hydrostatic_block_rests_with_warm_start(device):
     """Steady pressure, the warm start's best case: half the iterations, still at rest."""
     its = {}
     for warm in (False, True):
         scene = tm.scenes.hydrostatic_block(dim=2, spacing=0.02, size=(0.3, 0.3),
                                             warm_start=warm)
-        s, _ = run(scene.initial_state(), 150)
+        s, _ = run(scene.initial_state(device=device), 150)
         y_mid = float(s.x[:, 1].mean())
         s, its[warm] = run(s, 150)
         assert s.info["density_error"] <= scene.tol_density
@@ -83,18 +83,18 @@ def test_hydrostatic_block_rests_with_warm_start():
     assert np.mean(its[True]) < 0.7 * np.mean(its[False]), its
 
 
-def test_warm_start_off_and_other_solvers_carry_nothing():
+def test_warm_start_off_and_other_solvers_carry_nothing(device):
     for scene in (dam(False), dam(True, solver="iisph"), dam(True, solver="wcsph")):
-        s = tm.step(tm.step(scene.initial_state()))
+        s = tm.step(tm.step(scene.initial_state(device=device)))
         assert s.kappa is None
-    assert dam(True).initial_state().kappa is None
+    assert dam(True).initial_state(device=device).kappa is None
 
 
-def test_step_is_deterministic_with_warm_start():
+def test_step_is_deterministic_with_warm_start(device):
     """The warm start travels with the state, not in the solver: the same input state
     gives bitwise the same output, also after the solver has stepped other states."""
     scene = dam(True)
-    s, _ = run(scene.initial_state(), 30)
+    s, _ = run(scene.initial_state(device=device), 30)
     k_in = s.kappa.clone()
     a = tm.step(s)
     later, _ = run(a, 3)  # the solver's buffers now hold other values
@@ -108,9 +108,9 @@ def test_step_is_deterministic_with_warm_start():
     assert cold.info["density_iterations"] > a.info["density_iterations"]
 
 
-def test_warm_start_state_api():
+def test_warm_start_state_api(device):
     scene = dam(True)
-    s = tm.step(tm.step(scene.initial_state()))
+    s = tm.step(tm.step(scene.initial_state(device=device)))
     assert s.replace(v=s.v.clone()).kappa is s.kappa
     d = s.to(dtype=F64)
     assert d.kappa.dtype == F64 and torch.equal(d.kappa.float(), s.kappa)
@@ -123,7 +123,7 @@ def test_warm_start_state_api():
         s.replace(kappa=s.kappa.double()).validate()
 
 
-def test_warm_start_with_emitters():
+def test_warm_start_with_emitters(device):
     """Rows are particles: the count grows, emitted rows start with kappa = 0."""
     d = 0.02
     x = tm.scenes.lattice_block((0.0, 0.0), (0.4, 0.1), d)
@@ -135,7 +135,7 @@ def test_warm_start_with_emitters():
         initial_alpha=np.tile([0.0, 1.0], (len(x), 1)),
         boundary=tm.scenes.box_boundary((0.0, 0.0), (0.4, 0.45), d, open_top=True),
         emitters=(em,), speed_scale=2.5, warm_start=True)
-    s = scene.initial_state()
+    s = scene.initial_state(device=device)
     grew = 0
     for _ in range(75):
         n = s.active_count
@@ -155,14 +155,15 @@ def tiny(**kw):
     return tm.scenes.dam_break(dim=2, spacing=0.08, **{**opts, **kw})
 
 
-def tiny_state(scene, seed=0):
-    s = scene.initial_state(dtype=F64)
+def tiny_state(scene, device, seed=0):
+    s = scene.initial_state(device=device, dtype=F64)
     with torch.no_grad():
         s = tm.step(tm.step(s))
     g = torch.Generator().manual_seed(seed)
-    a = 0.2 + 0.6 * torch.rand(s.alpha.shape[0], generator=g, dtype=F64)
-    v = s.v + 0.05 * torch.randn(s.v.shape, generator=g, dtype=F64)
-    x = s.x + 0.05 * scene.spacing * torch.randn(s.x.shape, generator=g, dtype=F64)
+    # the same draws on every device: a CPU generator, moved
+    a = (0.2 + 0.6 * torch.rand(s.alpha.shape[0], generator=g, dtype=F64)).to(device)
+    v = s.v + (0.05 * torch.randn(s.v.shape, generator=g, dtype=F64)).to(device)
+    x = s.x + (0.05 * scene.spacing * torch.randn(s.x.shape, generator=g, dtype=F64)).to(device)
     return s.replace(x=x, v=v, alpha=torch.stack([a, 1 - a], 1))
 
 
@@ -179,26 +180,33 @@ def inputs_of(s):
                                                           s.kappa)]
 
 
-def test_warm_started_step_gradcheck():
+def nondet_tol(device):
+    """gradcheck's tolerance between two backward passes: 0 on the CPU; on CUDA the
+    adjoints add pair gradients with atomics of varying order (as tests/test_engine.py)."""
+    return 0.0 if device.type == "cpu" else 1e-10
+
+
+def test_warm_started_step_gradcheck(device):
     """One step, the warm start (State.kappa) among the inputs."""
-    s = tiny_state(tiny())
+    s = tiny_state(tiny(), device)
     assert float(s.kappa.max()) > 0.0
-    assert gradcheck(rollout_fn(s, 1), inputs_of(s), fast_mode=True)
+    assert gradcheck(rollout_fn(s, 1), inputs_of(s), fast_mode=True,
+                     nondet_tol=nondet_tol(device))
 
 
 @pytest.mark.parametrize("checkpoint,pressure", [(False, "unrolled"), (True, "recompute")])
-def test_warm_started_rollout_gradcheck(checkpoint, pressure):
+def test_warm_started_rollout_gradcheck(checkpoint, pressure, device):
     """Each step's stiffness warm-starts the next: the gradient follows it."""
-    s = tiny_state(tiny())
+    s = tiny_state(tiny(), device)
     f = rollout_fn(s, 3, checkpoint=checkpoint, pressure_gradient=pressure)
-    assert gradcheck(f, inputs_of(s), fast_mode=True)
+    assert gradcheck(f, inputs_of(s), fast_mode=True, nondet_tol=nondet_tol(device))
 
 
-def test_warm_start_memory_options_and_no_grad_path_agree():
+def test_warm_start_memory_options_and_no_grad_path_agree(device):
     """Unrolled, recomputed and checkpointed steps differentiate the same computation,
     and the recording path gives the numbers of the fast path."""
     sc = tiny(tol_density=1e-3, tol_divergence=1e-3, max_iterations=50)
-    s = tiny_state(sc)
+    s = tiny_state(sc, device)
     with torch.no_grad():
         ref = tm.Simulator(sc)(s, steps=3)
     grads = []
@@ -209,7 +217,9 @@ def test_warm_start_memory_options_and_no_grad_path_agree():
         out = sim(s.replace(x=x), steps=3, **opts)
         assert torch.equal(out.x.detach(), ref.x) and torch.equal(out.kappa, ref.kappa)
         (out.x.square().sum() + out.v.square().sum()).backward()
-        grads.append(torch.cat([x.grad.reshape(-1), sim.Cm.grad.reshape(-1),
-                                sim.densities.grad, sim.viscosity.grad.reshape(-1)]))
+        # (the Simulator's parameters, and so their gradients, live on the CPU)
+        grads.append(torch.cat([x.grad.reshape(-1)] + [
+            g.reshape(-1).to(device) for g in (sim.Cm.grad, sim.densities.grad,
+                                               sim.viscosity.grad)]))
     for g in grads[1:]:
         torch.testing.assert_close(g, grads[0], rtol=1e-10, atol=0)

@@ -30,7 +30,7 @@ import torch
 
 from .engine import BatchError, Engine, Frame, Params, check_batchable, engine_for, step_frame
 from .scene import Scene
-from .state import State
+from .state import State, require_state
 
 __all__ = ["BatchedScene", "BatchedState", "BatchError", "Simulator", "step", "rollout"]
 
@@ -92,9 +92,10 @@ class BatchedScene:
         K = self.phase_count
         xs, vs, als, acs, ks, ts = [], [], [], [], [], []
         for b, (sc, st) in enumerate(zip(self.scenes, states, strict=True)):
+            require_state(st, f"BatchedScene.stack: states[{b}]")
             if st.scene is not sc:
                 raise BatchError(f"states[{b}].scene is not scenes[{b}]")
-            if not st._trusted:
+            if not st.is_trusted():
                 st.validate()
             if st.dtype != ref.dtype or st.device != ref.device:
                 raise BatchError(f"states[{b}] is {st.dtype} on {st.device}, states[0] "

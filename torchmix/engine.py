@@ -54,7 +54,7 @@ from .kernels import forces as k_forces
 from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import solve as k_solve
-from .scene import Scene, cubic_spline_sigma
+from .scene import Scene, check_memory, cubic_spline_sigma
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
            "STEP_GRAPHS",
@@ -240,6 +240,7 @@ class Engine:
                  dtype: torch.dtype) -> None:
         scenes = tuple(scenes)
         mixture_name = check_batchable(scenes)
+        check_memory(scenes[0] if len(scenes) == 1 else scenes, device, dtype)
         self.scenes, self.device, self.dtype = scenes, device, dtype
         self.wp_device = wp.device_from_torch(device)
         f64 = dtype == torch.float64

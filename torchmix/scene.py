@@ -47,8 +47,62 @@ radius, so this is the usual acoustic Courant number 0.4 on the particle spacing
 h let a pouring jet blow up)."""
 
 
+MIN_SUPPORT_FACTOR = 1.5
+"""Smallest allowed ``support_factor`` (h / spacing). Below sqrt(2) = 1.414 a particle of
+the lattice sees only its 2 D axis neighbours (none at all below 1): the pressure solve
+then cannot hold the fluid (a 2D hydrostatic block collapsed by a particle spacing in 150
+steps at 1.0 and 1.2, held at 1.5 and above)."""
+
+ALPHA_SUM_TOL = 1e-4
+"""How far the rows of ``alpha`` may be from summing to one at the API boundary."""
+
+INDEX_LIMIT = 2**31 - 1
+"""Neighbour lists hold int32 indices: at most this many fluid (or boundary) rows."""
+
+
 class SceneError(ValueError):
     """A scene parameter is invalid; the message names the field and the fix."""
+
+
+def lattice_neighbor_count(support_factor: float, dim: int) -> int:
+    """Neighbours (self excluded) a particle of the ideal lattice has within the support
+    radius ``h = support_factor * spacing``, counting those at distance h too."""
+    m = int(math.floor(support_factor))
+    r2 = support_factor**2 * (1.0 + 1e-9)
+    ax = np.arange(-m, m + 1, dtype=np.float64) ** 2
+    rest = r2 - (ax if dim == 2 else (ax[:, None] + ax[None, :]).ravel())
+    rest = rest[rest >= 0]
+    return int((2 * np.floor(np.sqrt(rest)) + 1).sum()) - 1
+
+
+def check_values(name: str, a: np.ndarray) -> None:
+    """SceneError if the array ``name`` has NaN/inf entries."""
+    bad = int((~np.isfinite(a)).sum())
+    if bad:
+        raise SceneError(f"{name} has {bad} NaN/inf entries; give finite values")
+
+
+def check_fractions(name: str, a: np.ndarray, fix: str) -> None:
+    """SceneError unless the rows of fractions ``a`` [N, K] lie in [0, 1] and sum to 1."""
+    if not a.size:
+        return
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0.0 or hi > 1.0:
+        raise SceneError(f"{name} must lie in [0, 1], found values in [{lo:.3g}, {hi:.3g}]; "
+                         f"{fix}")
+    dev = float(np.abs(a.sum(1) - 1.0).max())
+    if dev > ALPHA_SUM_TOL:
+        raise SceneError(f"{name} rows must sum to 1, worst row is off by {dev:.3g}; "
+                         f"normalise with {name} / {name}.sum(1, keepdims=True)")
+
+
+def _integer(name: str, val: Any, lo: int) -> int:
+    """``val`` as an int >= lo, or SceneError naming ``name``."""
+    if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or int(val) < lo:
+        kind = "a non-negative integer" if lo == 0 else f"an integer >= {lo}"
+        raise SceneError(f"{name} must be {kind}, got {val!r}; pass an int or leave {name} "
+                         "unset for its default")
+    return int(val)
 
 
 def cubic_spline_sigma(dim: int, h: float) -> float:
@@ -229,6 +283,14 @@ class Scene:
             if not math.isfinite(val) or val <= 0:
                 raise SceneError(f"{name} must be a positive number, got {val!r}")
             set_(self, name, val)
+        if self.support_factor < MIN_SUPPORT_FACTOR:
+            raise SceneError(
+                f"support_factor={self.support_factor:g} is too small: the support radius "
+                "h = support_factor * spacing must reach the diagonal lattice neighbours at "
+                "sqrt(2) * spacing, or each particle sees only its axis neighbours (none "
+                "below 1) and the pressure solve cannot hold the fluid; use support_factor "
+                f">= {MIN_SUPPORT_FACTOR} (the default 2 is the usual cubic-spline choice)"
+            )
         for name in ("Cm", "Dm", "viscosity", "tol_density", "tol_divergence"):
             val = float(getattr(self, name))
             if not math.isfinite(val) or val < 0:
@@ -243,6 +305,8 @@ class Scene:
             raise SceneError(
                 f"mixture={self.mixture!r} is not known; choose one of {', '.join(MIXTURES)}"
             )
+        for name in ("min_iterations", "max_iterations"):
+            set_(self, name, _integer(name, getattr(self, name), 1))
         if not (1 <= int(self.min_iterations) <= int(self.max_iterations)):
             raise SceneError(
                 "need 1 <= min_iterations <= max_iterations, got "
@@ -255,17 +319,37 @@ class Scene:
         g = tuple(float(c) for c in g)
         if len(g) != D:
             raise SceneError(f"gravity must have {D} components for dim={D}, got {len(g)}")
+        if not all(math.isfinite(c) for c in g):
+            raise SceneError(f"gravity must be finite (m/s^2), got {g}")
         set_(self, "gravity", g)
         lo, hi = (tuple(float(c) for c in b) for b in self.domain)
+        if not all(math.isfinite(c) for c in lo + hi):
+            raise SceneError(f"domain must be finite (m): particles must stay inside a "
+                             f"bounded box, got lo={lo}, hi={hi}")
         if len(lo) != D or len(hi) != D or any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise SceneError(f"domain must be (lo, hi) with {D} components each and lo < hi")
         set_(self, "domain", (lo, hi))
         if self.sound_speed is None:
             set_(self, "sound_speed", 10.0 * self.speed_scale)
+        c_s = float(self.sound_speed)
+        if not math.isfinite(c_s) or c_s <= 0:
+            raise SceneError(f"sound_speed must be a positive number (m/s) or None "
+                             f"(10 x speed_scale), got {self.sound_speed!r}")
+        set_(self, "sound_speed", c_s)
         if self.max_neighbors is None:
             set_(self, "max_neighbors", 48 if D == 2 else 96)
         if self.max_boundary_neighbors is None:
             set_(self, "max_boundary_neighbors", 48 if D == 2 else 96)
+        for name in ("max_neighbors", "max_boundary_neighbors"):
+            set_(self, name, _integer(name, getattr(self, name), 0))
+        need = lattice_neighbor_count(self.support_factor, D)
+        if self.max_neighbors < need:
+            raise SceneError(
+                f"max_neighbors={self.max_neighbors} is below the {need} neighbours a "
+                f"particle of the ideal lattice has within h = {self.support_factor:g} x "
+                f"spacing (support_factor); raise max_neighbors to about {2 * need} "
+                "(compressed fluid has more) or lower support_factor"
+            )
         x0 = np.ascontiguousarray(np.asarray(self.initial_x, np.float64))
         a0 = np.ascontiguousarray(np.asarray(self.initial_alpha, np.float64))
         if x0.ndim != 2 or x0.shape[1] != D:
@@ -275,6 +359,13 @@ class Scene:
                 f"initial_alpha must have shape [N, K] = [{x0.shape[0]}, {len(dens)}], "
                 f"got {a0.shape}"
             )
+        check_values("initial_x", x0)
+        check_values("initial_alpha", a0)
+        check_fractions("initial_alpha", a0, "fix the initial fractions")
+        out = int(((x0 < np.asarray(lo)) | (x0 > np.asarray(hi))).any(1).sum())
+        if out:
+            raise SceneError(f"initial_x has {out} particles outside the domain {(lo, hi)}; "
+                             "move them inside or enlarge domain")
         set_(self, "initial_x", x0)
         set_(self, "initial_alpha", a0)
         b = self.boundary
@@ -298,11 +389,23 @@ class Scene:
             from .emitters import emitters_capacity
 
             set_(self, "capacity", x0.shape[0] + emitters_capacity(self.emitters, self.spacing))
-        if int(self.capacity) < x0.shape[0]:
+        set_(self, "capacity", _integer("capacity", self.capacity, 0))
+        if self.capacity < x0.shape[0]:
             raise SceneError(
                 f"capacity={self.capacity} is below the {x0.shape[0]} initial particles"
             )
-        set_(self, "capacity", int(self.capacity))
+        if self.capacity > INDEX_LIMIT or self.boundary_count > INDEX_LIMIT:
+            raise SceneError(
+                f"capacity={self.capacity} is above {INDEX_LIMIT} fluid rows (or the "
+                f"boundary has {self.boundary_count} particles): the neighbour lists hold "
+                "int32 indices; use a coarser spacing or a smaller domain"
+            )
+        if self.capacity == 0:
+            raise SceneError(
+                "the scene has no fluid particles: initial_x is empty and no emitters add "
+                "any; give initial_x (e.g. torchmix.scenes.lattice_block(lo, hi, spacing)) "
+                "or emitters"
+            )
         if self.solver == "wcsph":
             c = self.wcsph_sound_speed
             if self.dt * c / self.h > WCSPH_CFL_MAX:
@@ -387,3 +490,125 @@ class Scene:
     def phase_volume(self, alpha) -> Any:
         """Per-phase total volume ``sum_i V0 alpha_ik`` [m^D] of fractions [N, K]."""
         return self.rest_volume * alpha.sum(0)
+
+
+# -- memory ------------------------------------------------------------------------------
+
+HASH_GRID_DIMS = {2: (256, 256, 1), 3: (128, 128, 128)}
+"""Cells of the solvers' Warp hash grids (the solvers build them with these sizes)."""
+
+
+def _element_size(dtype: Any) -> int:
+    import torch
+
+    return torch.empty((), dtype=dtype or torch.float32).element_size()
+
+
+def _hash_grid_bytes(dim: int, points: int, groups: bool = False) -> int:
+    """A Warp hash grid: cell starts and ends (int32 per cell), then, once built with
+    ``points`` points, point ids and cells reserved at 1.5 x points and doubled for the
+    sort (int32), plus the 64-bit sort keys of a grouped grid."""
+    cells = int(np.prod(HASH_GRID_DIMS[dim]))
+    reserve = points * 3 // 2
+    return 2 * cells * 4 + 2 * 2 * reserve * 4 + (2 * reserve * 8 if groups else 0)
+
+
+def _rows_bytes(scene: Scene, es: int, max_neighbors: int, max_boundary: int) -> int:
+    """The per-row buffers of ``Solver.__init__`` (``t[...] = buf(...)``) for the scene's
+    capacity and boundary, and the step's input and output states."""
+    N, K, D, Nb = scene.capacity, scene.phase_count, scene.dim, scene.boundary_count
+    fluid = (
+        es * (9 * 3 + 2 * K + 8 + 9 + 2 * 3 * K + 1)  # vec3 x 9, alpha x 2, scalars x 8,
+        # tau, grad_alpha and drift, err
+        + 4 * (max_neighbors + max_boundary + 2)  # nbr, bnbr, count, bcount (int32)
+        + 4 * 3  # xf (float32 positions for the grid)
+    )
+    state = es * (3 * D + K + (1 if scene.warm_start else 0))  # x, v, accel, alpha, kappa
+    boundary = es * (2 * 3 + 1) + 4 * 3  # xb, vb, vol_b, xbf
+    return N * (fluid + 2 * state) + Nb * boundary
+
+
+def step_memory_bytes(scene: Scene, dtype: Any = None) -> int:
+    """Bytes a step of ``scene`` (without gradients) needs on its device, in ``dtype``
+    (float32 by default): the solver's preallocated buffers (rows = ``capacity``, neighbour
+    lists of ``max_neighbors`` and ``max_boundary_neighbors`` int32 each), its fluid and
+    boundary hash grids, and the step's input and output states. A step that records
+    gradients allocates its intermediates afresh each step (several times more)."""
+    es = _element_size(dtype)
+    need = _rows_bytes(scene, es, scene.max_neighbors, scene.max_boundary_neighbors)
+    need += _hash_grid_bytes(scene.dim, scene.capacity)
+    if scene.boundary_count:
+        need += _hash_grid_bytes(scene.dim, scene.boundary_count)
+    return int(need)
+
+
+def _batch_memory_bytes(scenes: tuple, dtype: Any) -> int:
+    """The batched solver's need: every scene's rows (neighbour lists as wide as the
+    widest scene's) and one pair of grouped hash grids for all of them."""
+    es = _element_size(dtype)
+    mn = max(sc.max_neighbors for sc in scenes)
+    mbn = max(sc.max_boundary_neighbors for sc in scenes)
+    need = sum(_rows_bytes(sc, es, mn, mbn) for sc in scenes)
+    n = sum(sc.capacity for sc in scenes)
+    nb = sum(sc.boundary_count for sc in scenes)
+    need += 4 * 3 * n + 4 * nb  # scene ids, live flags, grid groups; boundary scene ids
+    need += _hash_grid_bytes(scenes[0].dim, n, groups=True)
+    if nb:
+        need += _hash_grid_bytes(scenes[0].dim, nb, groups=True)
+    return int(need)
+
+
+def available_memory_bytes(device: Any) -> int | None:
+    """Bytes free for new tensors on ``device``: on CUDA the driver's free memory plus what
+    PyTorch's caching allocator holds unused; on the CPU the kernel's MemAvailable (psutil
+    where installed, else /proc/meminfo); None where unknown (then nothing is checked)."""
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(dev)
+        return int(free + torch.cuda.memory_reserved(dev) - torch.cuda.memory_allocated(dev))
+    if dev.type != "cpu":
+        return None
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except ImportError:
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(scene: Scene | Any, device: Any, dtype: Any = None) -> tuple[int, int | None]:
+    """Raise SceneError if a step of ``scene`` (or of the batch of a sequence of scenes)
+    cannot fit the memory available on ``device``; returns (needed, available) bytes
+    (available None: unknown, not checked). See :func:`step_memory_bytes`."""
+    single = isinstance(scene, Scene)
+    scenes = (scene,) if single else tuple(scene)
+    need = step_memory_bytes(scene, dtype) if single else _batch_memory_bytes(scenes, dtype)
+    avail = available_memory_bytes(device)
+    if avail is not None and need > avail:
+        import torch
+
+        gib = 2.0**30
+        rows = sum(sc.capacity for sc in scenes)
+        what = scenes[0].name if single else f"a batch of {len(scenes)} scenes"
+        fix = "use a coarser spacing (memory scales as spacing^-dim)"
+        if (dtype or torch.float32) == torch.float64:
+            fix += ", float32 instead of float64"
+        fix += ", a smaller domain (fewer particles or a smaller capacity)"
+        if not single:
+            fix += ", fewer scenes per batch"
+        raise SceneError(
+            f"{what}: a step of {rows} particles ({scenes[0].dim}D, "
+            f"{dtype or torch.float32}) needs about {need / gib:.2f} GiB on {device} but "
+            f"only {avail / gib:.2f} GiB is available; {fix}, or a device with more memory"
+        )
+    return need, avail

@@ -20,7 +20,7 @@ from .engine import (
     step_frame,
 )
 from .scene import Scene
-from .state import State
+from .state import State, require_state
 
 __all__ = ["step", "rollout", "Simulator", "SimulationError", "Params", "emit_rows",
            "PRESSURE_GRADIENTS"]
@@ -53,7 +53,8 @@ def step(state: State) -> State:
     with non-finite or out-of-domain positions; ``state.info`` has the pressure solves'
     iterations, errors and whether they converged.
     """
-    if not state._trusted:
+    require_state(state, "torchmix.step")
+    if not state.is_trusted():
         state.validate()
     return _state(_solver_for(state.scene, state.device, state.dtype).step(_frame(state)),
                   state)
@@ -71,7 +72,8 @@ def rollout(state: State, steps: int, every: int = 1, *, checkpoint: bool = Fals
     ``"recompute"`` keeps none and re-runs the DFSPH solves (same iteration counts)
     during backward.
     """
-    if not state._trusted:
+    require_state(state, "torchmix.rollout")
+    if not state.is_trusted():
         state.validate()
     engine = _solver_for(state.scene, state.device, state.dtype)
     states = []
@@ -118,9 +120,10 @@ class Simulator(torch.nn.Module):
 
     def forward(self, state: State, steps: int = 1, *, checkpoint: bool = False,
                 pressure_gradient: str = "unrolled") -> State:
+        require_state(state, "Simulator")
         if state.scene is not self.scene:
             raise ValueError("state.scene is not this Simulator's scene")
-        if not state._trusted:
+        if not state.is_trusted():
             state.validate()
         out, _ = rollout(state, steps, every=max(steps, 1), checkpoint=checkpoint,
                          params=self.params(state), pressure_gradient=pressure_gradient)
