@@ -42,7 +42,13 @@ in_code() {
   else (cd "$ROOT" && PYTHONPATH="$SITE:$ROOT" "$@"); fi
 }
 
-sec_tests() { step 240 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rf -x; }
+sec_tests() {
+  step 200 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rf
+  # the core step tests on the device fixture (tests/conftest.py)
+  step 150 env TORCHMIX_TEST_DEVICE=cuda $PY -m pytest -q -p no:cacheprovider -m "not cuda" -rf \
+    tests/test_engine.py tests/test_solver.py tests/test_batch.py tests/test_warm_start.py \
+    tests/test_emitters.py tests/test_bodies.py tests/test_pressure_solvers.py
+}
 
 sec_compare() {
   step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$OUT/old-cuda.pt" cuda
@@ -56,6 +62,9 @@ sec_bench() {
     step 90 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
       --warmup 30 --steps 100
   done
+  echo "## new, solve-level graphs only (TORCHMIX_GRAPHS=solve): 2D 10k, 3D 100k"
+  step 90 in_code new env TORCHMIX_GRAPHS=solve $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 \
+    --sizes 10000 100000 --warmup 30 --steps 100
   for code in old new; do
     echo "## $code: --paper"
     step 150 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
