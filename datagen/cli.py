@@ -18,6 +18,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from torchmix import io as tio
+from torchmix.cli import recipe_names
 
 from . import executors, generator
 from .recipe import RecipeError, load_recipe
@@ -52,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("recipe", help="recipe file (.toml) or the name of one in datasets/ "
-                                  "(quickstart, mix2d, mix3d)")
+                                  f"({', '.join(recipe_names())})")
     p.add_argument("--out", type=Path, default=None,
                    help="dataset folder (default: data/<recipe name>)")
     p.add_argument("--set", dest="overrides", action="append", default=[],

@@ -85,6 +85,8 @@ def test_dispatcher_help_describes_each_command_and_lists_all_recipes():
     assert "stir2d" in recipes
     gen = next(ln for ln in r.stdout.splitlines() if ln.split()[:1] == ["generate"])
     assert all(name in gen for name in recipes), gen
+    r = _run("-m", "torchmix.cli", "generate", "--help")  # its own help lists them too
+    assert all(name in " ".join(r.stdout.split()) for name in recipes), r.stdout
     if not _has_cuda_driver():
         assert WARP_WARNING not in r.stderr
 
