@@ -11,6 +11,9 @@ def test_reproduce_quick(tmp_path):
                  "pouring_volume.png", "gears_frames.png", "summary.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     s = json.loads((tmp_path / "summary.json").read_text())
+    # the report names the code that made it (a checkout's commit) next to the device
+    assert s["code"].startswith(("commit ", "torchmix "))
+    assert f"the code of {s['code']}" in (tmp_path / "report.md").read_text()
     dam = s["dam_break"]
     ours = abs(dam["ours, IISPH (dt 1 ms)"]["red_end"])
     ren = abs(dam["Ren et al. 2014, WCSPH (dt 0.2 ms)"]["red_end"])

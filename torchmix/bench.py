@@ -35,6 +35,25 @@ def device_name(device: torch.device) -> str:
     return f"CPU ({platform.processor() or platform.machine()}, 1 thread: Warp CPU kernels)"
 
 
+def code_version() -> str:
+    """The code a figure was made with: the git commit of this checkout (``+dirty``
+    with uncommitted changes), or the package version where it is not a checkout."""
+    import subprocess
+    from pathlib import Path
+
+    from . import __version__
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10, check=True).stdout
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--",
+                                "torchmix"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return f"torchmix {__version__}"
+    return f"commit {rev.strip()}{'+dirty' if dirty.strip() else ''}"
+
+
 def dam_break_for(dim: int, n_target: int, dt: float | None = None, **kw):
     """A 2-phase dam break with about ``n_target`` fluid particles (column 0.5 x 0.6 x 0.6
     in a 1.6 x 0.67 x 0.6 box, 2D: 0.5 x 0.5 in 1.6 x 0.67, scaled spacing)."""
