@@ -193,7 +193,7 @@ def test_validate_dir_from_the_command_line(dataset, tmp_path, capsys):
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"{dataset}: OK" in r.stdout
     assert cli.main(["validate", "validate", str(dataset), "--full"]) == 0  # old spelling
-    assert "all frames checked" in capsys.readouterr().out
+    assert "checked every frame" in capsys.readouterr().out
     assert cli.main(["validate", str(tmp_path)]) == 1  # not a dataset: listed, exit 1
     assert "metadata.json" in capsys.readouterr().out
 
