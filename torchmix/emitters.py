@@ -14,7 +14,6 @@ Running out of capacity raises :class:`torchmix.SimulationError`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,7 +130,3 @@ class Emitter:
             xs.append(c + base + n * (self.speed * (t1 - tj)))
         x = np.concatenate(xs)
         return x, np.broadcast_to(n * self.speed, x.shape).copy()
-
-
-def emitters_capacity(emitters: Sequence[Emitter], spacing: float) -> int:
-    return sum(e.total(spacing) for e in emitters)

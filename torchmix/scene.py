@@ -386,9 +386,10 @@ class Scene:
                 )
         set_(self, "_auto_capacity", self.capacity is None)
         if self.capacity is None:
-            from .emitters import emitters_capacity
-
-            set_(self, "capacity", x0.shape[0] + emitters_capacity(self.emitters, self.spacing))
+            # (each emitter's total release; no import of torchmix.emitters, which imports
+            # this module)
+            set_(self, "capacity", x0.shape[0] + sum(em.total(self.spacing)
+                                                     for em in self.emitters))
         set_(self, "capacity", _integer("capacity", self.capacity, 0))
         if self.capacity < x0.shape[0]:
             raise SceneError(
