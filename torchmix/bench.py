@@ -299,7 +299,12 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(a.device)
     sizes = a.sizes or ([1000, 5000, 20000] if device.type == "cpu"
                         else [10_000, 100_000, 1_000_000, 2_000_000])
-    print(f"torchmix bench on {device_name(device)}; torch {torch.__version__}"
+    import warp as wp
+
+    from .engine import _GRAPHS_ENV
+
+    print(f"torchmix bench on {device_name(device)}; {code_version()}; torch "
+          f"{torch.__version__}, warp {wp.__version__}; TORCHMIX_GRAPHS={_GRAPHS_ENV}"
           + ("; DFSPH warm start on" if a.warm_start else ""))
     print(HEADER)
     print("|---" * 12 + "|")
