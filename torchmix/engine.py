@@ -325,7 +325,7 @@ class Engine:
         self.table("hi", hi)
         # the pressure solves' per-scene stopping rule, run on the device (solve.converge)
         self.buffer("active", B, dtype=torch.int32)
-        t["all_active"] = torch.ones(B, dtype=torch.int32, device=device)
+        self.table("all_active", np.ones(B), torch.int32)
         self.buffer("it", 1, dtype=torch.int32)
         self.buffer("cond", 1, dtype=torch.int32)
         self.buffer("err_sum", B, dtype=torch.float64)
