@@ -85,11 +85,11 @@ sec_gen() {
   local code
   for code in old new; do
     echo "## $code"
-    rm -rf "$OUT/gen-$code"
-    step 240 in_code $code $PY -m datagen mix2d --out "$OUT/gen-$code" --device "$DEVICE" --no-previews \
-      --set splits.train=${GEN_N:-96} --set splits.valid=4 --set splits.test=4 -q
-    du -sh "$OUT/gen-$code" 2>/dev/null | tail -1
-    rm -rf "$OUT/gen-$code"
+    rm -rf "/tmp/gen-$code"
+    step 240 in_code $code $PY -m datagen mix2d --out "/tmp/gen-$code" --device "$DEVICE" --no-previews \
+      --set splits.train=${GEN_N:-96} --set splits.valid=4 --set splits.test=4
+    du -sh "/tmp/gen-$code" 2>/dev/null | tail -1
+    rm -rf "/tmp/gen-$code"
   done
 }
 
