@@ -37,11 +37,12 @@ Pouring episodes (the ``pour`` family, per-frame ``fill`` / ``reward`` / ``succe
 see :mod:`torchmix.envs.pour`) get, in addition:
 
 =================================== ============== ===========================================
-``observation.environment_state``   float32        ``[fill (9), goal (4), grid (G*K)]``: the
-                                    [13 + G*K]     volume [m^D] of each phase (padded to 3) in
+``observation.environment_state``   float32        ``[fill (9), goal (4), grid (G*3)]``: the
+                                    [13 + G*3]     volume [m^D] of each phase (padded to 3) in
                                                    the target, spilled and in the cup; the
                                                    goal volume and the target phase one-hot;
-                                                   the coarse grid as above
+                                                   the coarse grid as above, 3 phases always
+                                                   (the environment's fixed layout)
 ``observation.fluid`` (opt-in,      float32        positions [m] and fractions (padded to 3)
 ``fluid_particles=n``)              [n*(D+3)]      of a fixed subset of n fluid particles
                                                    (:func:`fluid_subset`: evenly spaced
@@ -396,6 +397,8 @@ def export_lerobot(
         eps = eps[: max(0, int(max_episodes))]
     bounds = np.asarray(meta["bounds"], np.float64)
     K = int(meta["phases"]["max"])
+    if names.get("pour"):  # the task's fixed layout, what torchmix/Pour2D-v0 observes
+        K = max(K, KMAX_POUR)
     cells = tuple(grid) if grid else DEFAULT_GRID[dim]
     if len(cells) != dim or any(int(c) < 1 for c in cells):
         raise ExportError(f"grid {cells}: give {dim} positive cell counts")
