@@ -8,6 +8,7 @@ import pytest
 
 from datagen import cli
 from torchmix import io as tio
+from torchmix.export import cli as export_cli
 from torchmix.export import lerobot as tlr
 
 FRAMES = 6
@@ -37,8 +38,8 @@ def test_pour_features_and_values(exported):
     tmp, ds = exported
     src = tmp / "src"
     f = ds.meta.features
-    K = tio.load_metadata(src)["phases"]["max"]
-    assert tuple(f["observation.environment_state"]["shape"]) == (9 + 4 + 16 * K,)
+    # the grid has the task's fixed 3 phases whatever the drawn episodes hold
+    assert tuple(f["observation.environment_state"]["shape"]) == (9 + 4 + 16 * 3,)
     assert tuple(f["observation.fluid"]["shape"]) == (8 * (2 + 3),)
     assert f["next.success"]["dtype"] == "bool" and f["next.done"]["dtype"] == "bool"
     assert tuple(f["observation.state"]["shape"]) == (6,)
@@ -71,3 +72,37 @@ def test_fluid_state_needs_pouring_episodes(tmp_path):
                      "--set", "splits.test=0", "--set", "simulation.frames=3"]) == 0
     with pytest.raises(tlr.ExportError, match="only pouring episodes"):
         tlr.export_lerobot(tmp_path / "s", "x/y", tmp_path / "lr", fluid_particles=4)
+
+
+def test_cli_fluid_particles_and_one_phase_layout(tmp_path, monkeypatch):
+    """`torchmix export lerobot --fluid-particles N` passes N through; a dataset whose
+    draws all hold one liquid still gets the environment's 3-phase layout, so a policy
+    trained on it takes torchmix/Pour2D-v0's observations."""
+    pytest.importorskip("lerobot")
+    gym_env = pytest.importorskip("torchmix.envs.gym")
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert cli.main(["pour2d", "--out", str(tmp_path / "src"), "-q", "--no-previews",
+                     "--set", "splits.train=1", "--set", "splits.valid=0",
+                     "--set", "splits.test=0", "--set", "simulation.frames=3",
+                     "--set", "families.pour.phases=1"]) == 0
+    assert tio.load_metadata(tmp_path / "src")["phases"]["max"] == 1
+    argv = ["lerobot", str(tmp_path / "src"), "--repo-id", REPO_ID, "--root",
+            str(tmp_path / "lr"), "--resolution", "32x24", "-q"]
+    assert export_cli.main([*argv, "--fluid-particles", "5"]) == 0
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=tmp_path / "lr", video_backend="pyav")
+    f = ds.meta.features
+    assert tuple(f["observation.fluid"]["shape"]) == (5 * (2 + 3),)
+    fl = ds[1]["observation.fluid"].numpy().reshape(5, 5)
+    tr = tio.read_trajectory(tmp_path / "src", "train", "00000")
+    idx = tlr.fluid_subset(tr["attrs"]["fluid_count"], 5)
+    np.testing.assert_allclose(fl[:, :2], tr["position"][1][idx], atol=1e-6)
+    np.testing.assert_allclose(fl[:, 2], 1.0)  # one liquid: alpha_0 = 1, the rest padding
+    np.testing.assert_allclose(fl[:, 3:], 0.0)
+    env = gym_env.PourEnv({"frames": 3}, resolution=(32, 24), render_mode=None)
+    assert tuple(f["observation.environment_state"]["shape"]) == \
+        env.observation_space["environment_state"].shape
+    with pytest.raises(SystemExit):  # argparse: a clear message, exit 2
+        export_cli.main([*argv, "--overwrite", "--fluid-particles", "0"])

@@ -17,6 +17,7 @@ examples:
   torchmix export lerobot data/stir2d --repo-id me/stir2d --root out/lerobot/stir2d
   torchmix export lerobot stir2d --repo-id me/stir2d --root out/lr --set splits.train=4
   torchmix export lerobot data/stir2d --repo-id me/stir2d --root out/lr --push
+  torchmix export lerobot data/pour2d --repo-id me/pour2d --root out/lr --fluid-particles 64
 
 DATASET_OR_RECIPE is a finished torchmix dataset folder (with metadata.json), or a
 recipe (file or name in datasets/) that is first generated with `torchmix generate`
@@ -54,6 +55,16 @@ def _grid(text: str) -> tuple[int, ...]:
         return tuple(int(v) for v in text.lower().split("x"))
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"{text!r}: use cells per axis, e.g. 4x4") from e
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number of particles >= 1")
+    return n
 
 
 def _recipe_args(p: argparse.ArgumentParser) -> None:
@@ -101,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "axis)")
     lr.add_argument("--max-episodes", type=int, default=None,
                     help="export at most this many episodes")
+    lr.add_argument("--fluid-particles", type=_positive, default=None, metavar="N",
+                    help="pouring episodes: add observation.fluid, the positions and "
+                         "fractions of a fixed subset of N fluid particles (default off)")
     lr.add_argument("--crf", type=int, default=None,
                     help="video quality, lower is better (default: LeRobot's)")
     lr.add_argument("--overwrite", action="store_true",
@@ -235,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         export_lerobot(src, args.repo_id, args.root, splits=args.splits or ("train",),
                        cameras=args.cameras, resolution=args.resolution, grid=args.grid,
-                       max_episodes=args.max_episodes, crf=args.crf,
+                       max_episodes=args.max_episodes,
+                       fluid_particles=args.fluid_particles, crf=args.crf,
                        overwrite=args.overwrite, push=args.push, private=args.private,
                        progress=progress)
     except ExportError as e:
