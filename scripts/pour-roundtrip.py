@@ -33,6 +33,8 @@ from importlib import metadata
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # this checkout's torchmix and datagen, not an installed copy
+    sys.path.insert(0, str(REPO))
 REPO_ID = "local/pour2d-roundtrip"
 RESOLUTION = (64, 48)
 

@@ -112,7 +112,8 @@ class PourEnv(gym.Env):
 
     Args:
         sim: simulation settings (``dim``, ``spacing``, ``dt``, ``write_every``,
-            ``frames``), default :data:`torchmix.envs.pour.SIM_DEFAULTS` (``pour2d``).
+            ``frames``) over :attr:`SIM`, :data:`torchmix.envs.pour.SIM_DEFAULTS`
+            (``pour2d``; :class:`Pour3DEnv`: the 3D ones).
         params: the task's parameter ranges over :data:`torchmix.envs.pour.DEFAULTS`.
         resolution: (width, height) of the images [px].
         bounds: [D, 2] extent of the cameras and the grid [m] (default
@@ -124,6 +125,8 @@ class PourEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    SIM: Mapping[str, Any] = tp.SIM_DEFAULTS
+    """Default simulation settings (``sim`` overrides them key by key)."""
 
     def __init__(self, sim: Mapping[str, Any] | None = None,
                  params: Mapping[str, Any] | None = None, *,
@@ -131,7 +134,7 @@ class PourEnv(gym.Env):
                  grid: Sequence[int] | None = None, cameras: Sequence[str] | None = None,
                  max_steps: int | None = None, render_mode: str | None = "rgb_array",
                  device: str = "cpu") -> None:
-        self.sim = dict(tp.SIM_DEFAULTS, **(sim or {}))
+        self.sim = dict(self.SIM, **(sim or {}))
         self.params = dict(params or {})
         self.params.pop("weight", None)
         D = int(self.sim["dim"])
@@ -190,6 +193,15 @@ class PourEnv(gym.Env):
         imgs = self.obs_maker.images(self.task, st.x.cpu().numpy(), st.alpha.cpu().numpy(),
                                      float(st.t))
         return next(iter(imgs.values()))
+
+
+class Pour3DEnv(PourEnv):
+    """:class:`PourEnv` in 3D (``torchmix/Pour3D-v0``): defaults
+    :data:`torchmix.envs.pour.SIM_DEFAULTS_3D` (the ``pour3d`` recipe); cameras ``front``
+    (xz), ``side`` (yz), ``top`` (xy); action ``[v_x, v_y, v_z, omega]`` (omega about +y,
+    > 0 pours towards the target); ``agent_pos`` [8]."""
+
+    SIM = tp.SIM_DEFAULTS_3D
 
 
 class PourVectorEnv(gym.vector.VectorEnv):

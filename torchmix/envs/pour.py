@@ -17,8 +17,9 @@ right wall, the point it pours over and turns about.
 
 Action ``[v_x, (v_y,) v_z, omega]`` (the layout of the ``datagen`` bodied families):
 the lip's velocity [m/s] and the angular velocity about the lip [rad/s] (2D:
-counter-clockwise positive, so pouring to the right is omega < 0; 3D: see
-:attr:`PourTask.tilt_sign`; 3D is drafted, not tested), held for one control frame.
+counter-clockwise positive, so pouring to the right is omega < 0; 3D: about +y, right
+handed, so pouring to the right is omega > 0; :attr:`PourTask.tilt_sign`), held for one
+control frame.
 Commands are clipped to ``max_speed`` / ``max_omega`` and to the workspace (the lip
 stays in a box that keeps the whole cup inside the container and above the target's rim;
 the tilt stays within ``[-max_tilt, 0.2]`` rad towards the target).
@@ -91,6 +92,9 @@ positions fractions of the box width."""
 SIM_DEFAULTS: dict[str, Any] = {"dim": 2, "spacing": 0.015, "dt": 0.002, "write_every": 10,
                                 "frames": 151, "support_factor": 2.0}
 """Simulation settings of the ``pour2d`` recipe (frame dt 0.02 s, 3 s)."""
+SIM_DEFAULTS_3D: dict[str, Any] = dict(SIM_DEFAULTS, dim=3, spacing=0.02)
+"""Simulation settings of the ``pour3d`` recipe (20 mm: the coarsest spacing at which the
+default cup fits its workspace in 3D)."""
 
 
 def _u(rng: np.random.Generator, r) -> float:
@@ -269,7 +273,7 @@ class PourTask:
                                     [c_hi[-1]]]) * s
         self.cup_inner = (c_lo * s, c_hi * s)  # in the cup's initial frame
         self.target_inner = (t_lo * s, t_hi * s)
-        axis = (0.0, 0.0, 1.0) if D == 2 else (0.0, -1.0, 0.0)
+        axis = (0.0, 0.0, 1.0) if D == 2 else (0.0, 1.0, 0.0)  # +y turns z towards +x
         self.axis = np.array(axis)
         self.motion = CommandedMotion(self.lip0, 0.0, axis)
         body = RigidBody(cup_x, self.motion, support=sf * s, name="cup", spacing=s)
@@ -288,7 +292,10 @@ class PourTask:
         self.total = V0 * alpha.sum(0)
         self.goal = float(spec.goal_fraction * self.total[spec.target_phase])
         # workspace of the lip
-        R = float(np.linalg.norm(cup_x - self.lip0, axis=1).max()) + 0.5 * s
+        # the cup's reach about the lip in the plane it turns in (3D: x, z; the depth axis
+        # y is the axis of rotation)
+        arm = (cup_x - self.lip0)[:, [0, D - 1]]
+        R = float(np.linalg.norm(arm, axis=1).max()) + 0.5 * s
         out_h = (c_hi[-1] - c_lo[-1] + WALL) * s  # lip above the cup's outer bottom
         c = CLEARANCE * s
         rim = t_hi[-1] * s + WALL * s
