@@ -139,6 +139,8 @@ class Pour(Family):
                                               np.zeros((0, spec.dim)))
         body_store = task.body_store if wl >= 1 else np.zeros(0, np.int64)
         params = {"task_seed": task_seed, "spec": spec.to_dict(), "goal": task.goal,
+                  # the closed box's inner size [m] (every family's container)
+                  "container": [c * spec.spacing for c in spec.box_cells],
                   "target_phase": spec.target_phase, "phases": spec.phases,
                   "densities": list(spec.densities), "Cm": spec.Cm, "Dm": spec.Dm,
                   "viscosity": spec.viscosity}

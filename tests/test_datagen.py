@@ -122,6 +122,8 @@ def test_help_documents_options():
 @pytest.mark.parametrize("name", sorted(FAMILIES))
 def test_family_builds_valid_scene(name, dim):
     spacing = 0.05 if dim == 3 else 0.025
+    if name == "pour":  # the coarsest spacings at which its default cup fits its workspace
+        spacing = 0.02 if dim == 3 else 0.015
     raw = _raw(dim=dim, spacing=spacing)
     raw["families"] = {name: {}}
     r = check_recipe(raw)
