@@ -44,6 +44,7 @@ in_code() {
 
 sec_tests() {
   step 200 $PY -m pytest -m cuda -q -p no:cacheprovider tests -rf
+  [ "${CORE_TESTS:-1}" = 1 ] || return 0
   # the core step tests on the device fixture (tests/conftest.py)
   step 150 env TORCHMIX_TEST_DEVICE=cuda $PY -m pytest -q -p no:cacheprovider -m "not cuda" -rf \
     tests/test_engine.py tests/test_solver.py tests/test_batch.py tests/test_warm_start.py \
@@ -67,8 +68,8 @@ sec_bench() {
     --sizes 10000 100000 --warmup 30 --steps 100
   for code in old new; do
     echo "## $code: --paper"
-    step 150 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
-      --warmup 10 --steps 30
+    step 100 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
+      --warmup 5 --steps 15
   done
 }
 
@@ -95,7 +96,7 @@ sec_gen() {
 
 sec_envs() {
   [ -f scripts/bench_envs.py ] || { echo "no scripts/bench_envs.py"; return 0; }
-  step 120 in_code new $PY scripts/bench_envs.py --device "$DEVICE" --envs 1 16 64 256
+  step 100 in_code new $PY scripts/bench_envs.py --device "$DEVICE" --envs 1 16 64 256
 }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
