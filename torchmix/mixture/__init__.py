@@ -16,28 +16,10 @@ One engine runs one model for all its scenes (scenes with one phase, or with
 
 from __future__ import annotations
 
-_REGISTRY: dict[str, type] = {}
+from ..registry import Registry
 
-
-def register(name: str):
-    """Class decorator: make the model selectable as ``Scene(mixture=name)``."""
-    def deco(cls):
-        cls.name = name
-        _REGISTRY[name] = cls
-        return cls
-    return deco
-
-
-def get(name: str) -> type:
-    try:
-        return _REGISTRY[name]
-    except KeyError:
-        raise ValueError(f"mixture={name!r} is not known; choose one of "
-                         f"{', '.join(sorted(_REGISTRY))}") from None
-
-
-def names() -> tuple[str, ...]:
-    return tuple(_REGISTRY)
+_REGISTRY = Registry("mixture")
+register, get, names = _REGISTRY.register, _REGISTRY.get, _REGISTRY.names
 
 
 class MixtureModel:

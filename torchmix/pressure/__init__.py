@@ -15,28 +15,10 @@ A new solver is one new module with ``@register("name")`` imported below.
 
 from __future__ import annotations
 
-_REGISTRY: dict[str, type] = {}
+from ..registry import Registry
 
-
-def register(name: str):
-    """Class decorator: make the solver selectable as ``Scene(solver=name)``."""
-    def deco(cls):
-        cls.name = name
-        _REGISTRY[name] = cls
-        return cls
-    return deco
-
-
-def get(name: str) -> type:
-    try:
-        return _REGISTRY[name]
-    except KeyError:
-        raise ValueError(f"solver={name!r} is not known; choose one of "
-                         f"{', '.join(sorted(_REGISTRY))}") from None
-
-
-def names() -> tuple[str, ...]:
-    return tuple(_REGISTRY)
+_REGISTRY = Registry("solver")
+register, get, names = _REGISTRY.register, _REGISTRY.get, _REGISTRY.names
 
 
 class PressureSolver:
