@@ -81,8 +81,11 @@ def test_batch_of_mixed_mixture_models_is_refused():
 
 
 def test_strategies_are_registered_by_name():
-    assert set(pressure.names()) == {"dfsph", "iisph", "wcsph"}
-    assert set(mixture.names()) == {"dfmm", "ren2014", "none"}
+    from torchmix.scene import MIXTURES, SOLVERS
+
+    # the names Scene accepts are exactly the registered strategies
+    assert set(pressure.names()) == set(SOLVERS) == {"dfsph", "iisph", "wcsph"}
+    assert set(mixture.names()) == set(MIXTURES) == {"dfmm", "ren2014", "none"}
     with pytest.raises(ValueError, match="choose one of"):
         pressure.get("sph9000")
 
