@@ -32,7 +32,7 @@ step() {
   local t=$(( m < l ? m : l ))
   if [ "$t" -le 5 ]; then echo "### SKIP (no time left): $*"; return 0; fi
   echo "### $(date +%T) [+$(( $(date +%s) - T0 ))s, limit ${t}s] $*"
-  timeout -s INT -k 10 "$t" "$@"
+  timeout -s INT -k 10 "$t" bash -c '"$@"' _ "$@"
   echo "### rc=$? after +$(( $(date +%s) - T0 ))s"
 }
 # in CODE (old|new): run a command from that tree with it first on the path
@@ -99,6 +99,8 @@ sec_envs() {
   step 100 in_code new $PY scripts/bench_envs.py --device "$DEVICE" --envs 1 16 64 256
 }
 
+export -f in_code
+export OLD ROOT SITE
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 $PY -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"
 for s in ${@:-tests compare bench batch gen envs}; do

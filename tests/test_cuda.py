@@ -91,10 +91,9 @@ def test_cuda_batch_matches_alone():
 
 @requires_cuda
 def test_cuda_batch_graphs_equal_eager(monkeypatch):
-    """The whole step as one CUDA graph (its pressure solves conditional while nodes; the
-    default), the solves alone as graphs (``STEP_GRAPHS = False``) and the body motions
-    as a torch CUDA graph replay the eager step: same floats, same iterations (warm
-    start, a rotating gear)."""
+    """The pressure solves as CUDA graphs with conditional while nodes (the default) and
+    the body motions as a torch CUDA graph replay the eager step: same floats, same
+    iterations (warm start, a rotating gear)."""
     from test_batch import _three_2d
 
     from torchmix import batch as tb
@@ -104,7 +103,7 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
     dam = scenes.dam_break(2, densities=(1000.0, 1200.0), spacing=0.04, container=(0.6, 0.5),
                            column=(0.3, 0.3), dt=gear.dt, Cm=0.002, warm_start=True)
 
-    def run(graphs, scs, step_graphs=True):
+    def run(graphs, scs, step_graphs=False):
         monkeypatch.setattr(engine, "USE_GRAPHS", graphs)
         monkeypatch.setattr(engine, "STEP_GRAPHS", step_graphs)
         batch = tb.BatchedScene.from_scenes(scs)
@@ -114,12 +113,10 @@ def test_cuda_batch_graphs_equal_eager(monkeypatch):
 
     for group in (_three_2d(warm_start=True), [gear, dam]):
         a, sa = run(True, group)
-        c, sc = run(True, group, step_graphs=False)
         b, sb = run(False, group)
-        assert set(sa._graphs) == {("step", True)} and not sb._graphs
-        assert set(sc._graphs) == {("divergence", 0), ("density", 1)}
+        assert set(sa._graphs) == {("divergence", 0), ("density", 1)} and not sb._graphs
         assert (sa._body_graph is not None) == (group[0] is gear)  # captured where bodies
-        for o in (a, c):
+        for o in (a,):
             for name in ("x", "v", "alpha", "accel", "kappa"):
                 d = (getattr(o, name) - getattr(b, name)).abs().max().item()
                 assert d <= 1e-12, f"{name} differs by {d}"

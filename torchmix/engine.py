@@ -61,13 +61,14 @@ __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GR
            "emit_rows", "engine_for", "step_frame"]
 
 # Captured graphs: the pressure solves as device-side loops (wp.capture_while) with no
-# host round trip per iteration, and on CUDA the whole step's launches as one graph; same
-# floats as eager (they replay the same launches). TORCHMIX_GRAPHS unset, "auto" or "1":
-# on (CPU: the solves; CUDA: the step); "solve": the solves only; "0": never (eager, one
-# host read of the loop flag per Jacobi iteration).
+# host round trip per iteration; same floats as eager (they replay the same launches).
+# TORCHMIX_GRAPHS unset, "auto" or "1": the solves (CPU and CUDA); "step": on CUDA the
+# whole step's launches as one graph (experimental: on an H200 its batched steps did not
+# match the scenes alone, see docs/benchmarks.md); "0": never (eager, one host read of
+# the loop flag per Jacobi iteration).
 _GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
 USE_GRAPHS: bool = _GRAPHS_ENV != "0"
-STEP_GRAPHS: bool = _GRAPHS_ENV not in ("0", "solve")
+STEP_GRAPHS: bool = _GRAPHS_ENV == "step"
 
 BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
 """Scene fields every scene of one engine shares (the step's structure and kernels'
