@@ -52,8 +52,9 @@ sec_tests() {
 }
 
 sec_compare() {
-  step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$OUT/old-cuda.pt" cuda
-  step 90 in_code new $PY scripts/compare-engine.py "$OUT/old-cuda.pt" cuda
+  local ref=${OLDREF:-$OUT/old-cuda.pt}  # OLDREF: a reference made earlier on this GPU kind
+  [ -f "$ref" ] || step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$ref" cuda
+  step 90 in_code new $PY scripts/compare-engine.py "$ref" cuda
 }
 
 sec_bench() {
