@@ -224,12 +224,36 @@ def pi_visc(vij, dij, rho_sum, nu_h_cs, h):
     return -2.0 * nu_h_cs / rho_sum * vx.clamp(max=0.0) / ((dij * dij).sum(-1) + 0.01 * h * h)
 
 
+def mixture_viscosity(alpha, rho_k, nu_k):
+    """Dynamic viscosity of the mixture mu_i = sum_k alpha_ik rho_k nu_k [Pa s]."""
+    return (alpha * (rho_k * nu_k)[None, :]).sum(1)
+
+
+def morris_viscosity(x, v, nbr, xb, vb, bnbr, vol_b, rho_hat, rho0, mu, V0, h, sigma):
+    """Laminar viscosity (Morris, Fox & Zhu 1997) [N, 3] m/s^2:
+
+    sum_j m_j (mu_i + mu_j) (x_ij . grad W_ij) / (rho_i rho_j (|x_ij|^2 + 0.01 h^2)) v_ij
+    + the walls as mirrored fluid: m_b = rho0_i V_b, rho_b = rho_i, mu_b = mu_i, v_b.
+    """
+    g, gb = _grads(x, xb, h, sigma)
+    dij, dib = pair_diff(x, x), pair_diff(x, xb)
+    rho = rho0 * rho_hat
+    eps = 0.01 * h * h
+    cij = (V0 * rho0)[None, :] * (mu[:, None] + mu[None, :]) * (dij * g).sum(-1) / (
+        rho[:, None] * rho[None, :] * ((dij * dij).sum(-1) + eps))
+    cib = (rho0[:, None] * vol_b[None, :]) * (2.0 * mu[:, None]) * (dib * gb).sum(-1) / (
+        (rho * rho)[:, None] * ((dib * dib).sum(-1) + eps))
+    return ((nbr * cij)[..., None] * pair_diff(v, v)).sum(1) + (
+        (bnbr * cib)[..., None] * pair_diff(v, vb)).sum(1)
+
+
 def nonpressure(x, v, accel, nbr, xb, vb, bnbr, vol_b, rho_hat, rho0, gamma, tau, gravity,
-                nu_h_cs, V0, h, sigma, dt, use_mixture):
+                nu_h_cs, V0, h, sigma, dt, use_mixture, mu=None):
     """v*_i = v_i + dt (g + visc_i + [div tau_Dm]_i + [M_m]_i).
 
-    visc_i = -sum_j m_j Pi_ij grad W_ij - sum_b (rho0_i V_b) Pi_ib grad W_ib, with the
-    boundary as mirrored fluid (rho_b = rho_i, v_b); rho_i = rho0_i rho_hat_i.
+    Artificial (``mu`` None): visc_i = -sum_j m_j Pi_ij grad W_ij - sum_b (rho0_i V_b)
+    Pi_ib grad W_ib, with the boundary as mirrored fluid (rho_b = rho_i, v_b); rho_i =
+    rho0_i rho_hat_i. Laminar (``mu`` [N] Pa s given): :func:`morris_viscosity`.
     div tau_i = sum_j (V0 / rho_hat_j) (tau_i + tau_j) grad W_ij;  M_m = (1 - gamma)(g - a).
     """
     g, gb = _grads(x, xb, h, sigma)
@@ -237,10 +261,14 @@ def nonpressure(x, v, accel, nbr, xb, vb, bnbr, vol_b, rho_hat, rho0, gamma, tau
     rho = rho0 * rho_hat
     m = V0 * rho0
     grav = torch.as_tensor(gravity, dtype=x.dtype)
-    pij = pi_visc(pair_diff(v, v), dij, rho[:, None] + rho[None, :], nu_h_cs, h)
-    pib = pi_visc(pair_diff(v, vb), dib, 2.0 * rho[:, None], nu_h_cs, h)
-    visc = -((nbr * m[None, :] * pij)[..., None] * g).sum(1)
-    visc = visc - ((bnbr * rho0[:, None] * vol_b[None, :] * pib)[..., None] * gb).sum(1)
+    if mu is None:
+        pij = pi_visc(pair_diff(v, v), dij, rho[:, None] + rho[None, :], nu_h_cs, h)
+        pib = pi_visc(pair_diff(v, vb), dib, 2.0 * rho[:, None], nu_h_cs, h)
+        visc = -((nbr * m[None, :] * pij)[..., None] * g).sum(1)
+        visc = visc - ((bnbr * rho0[:, None] * vol_b[None, :] * pib)[..., None] * gb).sum(1)
+    else:
+        visc = morris_viscosity(x, v, nbr, xb, vb, bnbr, vol_b, rho_hat, rho0, mu, V0, h,
+                                sigma)
     a = grav[None, :] + visc
     if use_mixture:
         tsum = tau[:, None, :, :] + tau[None, :, :, :]  # [N, N, 3, 3]

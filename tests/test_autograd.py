@@ -180,10 +180,30 @@ def test_op_nonpressure(use_mixture):
     def f(x, v, accel, xb, vb, vol_b, rho_hat, rho0, gamma, tau, g, nu):
         return ops.launch(k_forces.F64.nonpressure, c.n, [
             x, v, accel, c.nbr, c.count, xb, vb, c.bnbr, c.bcount, vol_b, rho_hat, rho0, gamma,
-            tau, sid(c), g, nu, use_mixture * ones(1), c.V0, c.h, c.sigma, c.dt],
-            [z(c.n, 3)])[0]
+            tau, sid(c), g, nu, use_mixture * ones(1), z(c.n), 0 * ones(1), c.V0, c.h,
+            c.sigma, c.dt], [z(c.n, 3)])[0]
     assert gradcheck(f, req(c.x, c.v, c.accel, c.xb, c.vb, c.vol_b, c.rho_hat,
                                            c.rho0, c.gamma, tau, grav(c), p1(0.15)))
+
+
+@pytest.mark.parametrize("use_mixture", [0, 1])
+def test_op_nonpressure_morris(use_mixture):
+    """The laminar viscosity, with the phases' kinematic viscosities nu_k [1, K] (a
+    per-scene table) and densities through the mixture viscosity op."""
+    c = case(seed=5)
+    tau = 0.01 * torch.randn(c.n, 3, 3, generator=torch.Generator().manual_seed(6), dtype=F64)
+    def f(x, v, accel, xb, vb, vol_b, rho_hat, alpha, rho_k, nu_k, tau, g):
+        rho0, gamma = ops.launch(k_density.F64.mixture_props, c.n,
+                                 [alpha, table(rho_k), sid(c), ones(1)], [z(c.n), z(c.n)])
+        (mu,) = ops.launch(k_forces.F64.viscosity, c.n,
+                           [alpha, table(rho_k), table(nu_k), sid(c)], [z(c.n)])
+        return ops.launch(k_forces.F64.nonpressure, c.n, [
+            x, v, accel, c.nbr, c.count, xb, vb, c.bnbr, c.bcount, vol_b, rho_hat, rho0, gamma,
+            tau, sid(c), g, p1(0.0), use_mixture * ones(1), mu, ones(1), c.V0, c.h, c.sigma,
+            c.dt], [z(c.n, 3)])[0]
+    nu_k = torch.tensor([1e-3, 4e-3, 2e-4], dtype=F64)
+    assert gradcheck(f, req(c.x, c.v, c.accel, c.xb, c.vb, c.vol_b, c.rho_hat, c.alpha,
+                            c.rho_k, nu_k, tau, grav(c)))
 
 
 def test_op_advect():

@@ -677,13 +677,20 @@ def _random_tau(c, seed):
     return tau
 
 
-def _nonpressure(c, tau, nu_h_cs, use_mixture, out):
+def _nonpressure(c, tau, nu_h_cs, use_mixture, out, mu=None):
+    """The nonpressure kernel on case ``c``: artificial viscosity ``nu_h_cs`` (model 0)
+    or, with ``mu`` [N] (Pa s), the laminar one (model 1; the artificial one poisoned)."""
     dt = c.x.dtype
+    model = 0 if mu is None else 1
+    if mu is None:
+        mu = poison(c.n, dtype=dt)  # not read by the artificial model
+    else:
+        nu_h_cs = float("nan")  # not read by the laminar model
     launch(ns(k_forces, dt).nonpressure, c.n, [
         wvec(c.x), wvec(c.v), wvec(c.accel), warr(c.nbr), warr(c.count), wvec(c.xb), wvec(c.vb),
         warr(c.bnbr), warr(c.bcount), warr(c.vol_b), warr(c.rho_hat), warr(c.rho0),
         warr(c.gamma), wmat(tau), SID(c.n), G1(c.gravity, dt), P1(nu_h_cs, dt),
-        I32([use_mixture]), c.V0, c.h, c.sigma, c.dt, wvec(out)])
+        I32([use_mixture]), warr(mu), I32([model]), c.V0, c.h, c.sigma, c.dt, wvec(out)])
 
 
 @DIMS
@@ -707,6 +714,55 @@ def test_nonpressure(dim, use_mixture):
                            c.vol_b, c.rho_hat, c.rho0, c.gamma, tau, c.gravity, nu_h_cs, c.V0,
                            c.h, c.sigma, c.dt, use_mixture)
     assert (want - no_b).abs().max() > 1e-5
+
+
+NU_K = (1e-3, 4e-3, 2e-4)  # kinematic viscosities of the case's three phases [m^2/s]
+
+
+def test_mixture_viscosity_two_scenes():
+    """mu_i = sum_k alpha_ik rho_k nu_k with the (rho_k, nu_k) rows of each row's scene."""
+    cases = [make_case(2, 90), make_case(2, 91, n=30)]
+    c, sid = stack(*cases)
+    nu_k = torch.tensor([NU_K, [2e-3, 1e-4, 5e-4]], dtype=F64)
+    rho_k = c.rho_k.clone()
+    rho_k[1] = torch.tensor([900.0, 1100.0, 1400.0])
+    out = poison(c.n)
+    launch(k_forces.F64.viscosity, c.n, [warr(c.alpha), warr(rho_k), warr(nu_k), I32(sid),
+                                         warr(out)])
+    for b in range(2):
+        r = rows_of(cases, b)
+        close(out[r], ref.mixture_viscosity(c.alpha[r], rho_k[b], nu_k[b]))
+    assert not torch.allclose(out[rows_of(cases, 1)],
+                              ref.mixture_viscosity(c.alpha, rho_k[0], nu_k[0])[rows_of(cases, 1)])
+
+
+@DIMS
+@pytest.mark.parametrize("use_mixture", [0, 1])
+def test_nonpressure_morris(dim, use_mixture):
+    """The laminar (Morris) viscosity against the reference; it is the Laplacian's SPH
+    form: zero for a uniform velocity field, and it damps (the viscous power
+    sum_i m_i v_i . visc_i is negative for still walls)."""
+    c = make_case(dim, 84 + use_mixture)
+    tau = _random_tau(c, 9)
+    mu = ref.mixture_viscosity(c.alpha, c.rho_k, torch.tensor(NU_K, dtype=F64))
+    out = poison(c.n, 3)
+    _nonpressure(c, tau, 0.0, use_mixture, out, mu=mu)
+    want = ref.nonpressure(c.x, c.v, c.accel, c.nbr_mask, c.xb, c.vb, c.bnbr_mask, c.vol_b,
+                           c.rho_hat, c.rho0, c.gamma, tau, c.gravity, 0.0, c.V0, c.h,
+                           c.sigma, c.dt, use_mixture, mu=mu)
+    close(out - c.v, want - c.v)
+    visc = ref.morris_viscosity(c.x, c.v, c.nbr_mask, c.xb, c.vb, c.bnbr_mask, c.vol_b,
+                                c.rho_hat, c.rho0, mu, c.V0, c.h, c.sigma)
+    assert visc.abs().max() > 1e-3  # the viscosity is a visible part of the result
+    # a uniform velocity (walls moving with it) feels no viscosity
+    u = torch.zeros(3, dtype=F64)
+    u[:dim] = 0.7
+    still = ref.morris_viscosity(c.x, c.v * 0 + u, c.nbr_mask, c.xb, c.vb * 0 + u, c.bnbr_mask,
+                                 c.vol_b, c.rho_hat, c.rho0, mu, c.V0, c.h, c.sigma)
+    assert still.abs().max() < 1e-12
+    walls_still = ref.morris_viscosity(c.x, c.v, c.nbr_mask, c.xb, c.vb * 0, c.bnbr_mask,
+                                       c.vol_b, c.rho_hat, c.rho0, mu, c.V0, c.h, c.sigma)
+    assert float((c.V0 * c.rho0[:, None] * c.v * walls_still).sum()) < 0.0
 
 
 @DIMS

@@ -54,7 +54,7 @@ from .kernels import forces as k_forces
 from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import solve as k_solve
-from .scene import Scene, check_memory, cubic_spline_sigma
+from .scene import VISCOSITY_MODELS, Scene, check_memory, cubic_spline_sigma
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
            "STEP_GRAPHS",
@@ -93,8 +93,10 @@ class Params:
 
     Tensors on the engine's device and dtype, differentiable when they come from a
     Simulator, one row per scene: ``densities`` [B, K] (or [K] for one scene) kg/m^3,
-    ``Cm`` [B] s, ``Dm`` [B] m^2/s, ``viscosity`` [B] (dimensionless) and ``gravity``
-    [B, 3] m/s^2 (zero-padded to 3).
+    ``Cm`` [B] s, ``Dm`` [B] m^2/s, ``viscosity`` [B] (dimensionless), ``gravity``
+    [B, 3] m/s^2 (zero-padded to 3) and ``kinematic_viscosity`` [B, K] (or [K]) m^2/s,
+    the phases' nu_k of the laminar viscosity (``Scene.viscosity_model="morris"``);
+    None: the scenes' own ``Scene.kinematic_viscosity``.
     """
 
     densities: torch.Tensor
@@ -102,10 +104,12 @@ class Params:
     Dm: torch.Tensor
     viscosity: torch.Tensor
     gravity: torch.Tensor
+    kinematic_viscosity: torch.Tensor | None = None
 
     @staticmethod
     def make(densities: Any, Cm: Any, Dm: Any, viscosity: Any, gravity: Any,
-             device: torch.device, dtype: torch.dtype) -> Params:
+             device: torch.device, dtype: torch.dtype,
+             kinematic_viscosity: Any = None) -> Params:
         """One scene's Params from numbers or tensors (tensors keep their history)."""
         def cv(val: Any) -> torch.Tensor:
             if isinstance(val, torch.Tensor):
@@ -114,30 +118,36 @@ class Params:
 
         g = cv(gravity).reshape(-1)
         g = torch.nn.functional.pad(g, (0, 3 - g.shape[0])).reshape(1, 3)
+        nu = None if kinematic_viscosity is None else cv(kinematic_viscosity).reshape(-1)
         return Params(cv(densities).reshape(-1).contiguous(), cv(Cm).reshape(1),
-                      cv(Dm).reshape(1), cv(viscosity).reshape(1), g.contiguous())
+                      cv(Dm).reshape(1), cv(viscosity).reshape(1), g.contiguous(), nu)
 
     @staticmethod
     def from_scene(scene: Scene, device: torch.device, dtype: torch.dtype) -> Params:
         return Params.make(scene.densities, scene.Cm, scene.Dm, scene.viscosity,
-                           scene.gravity, device, dtype)
+                           scene.gravity, device, dtype, scene.phase_kinematic_viscosity)
 
     @staticmethod
     def stack(params: Sequence[Params], phases: int) -> Params:
-        """One row per scene: densities padded to ``phases`` columns with the scene's
-        first density (a padded phase has alpha = 0 everywhere and adds exact zeros)."""
-        rows = []
-        for p in params:
-            d = p.densities.reshape(-1)
-            pad = phases - d.shape[0]
-            rows.append(torch.cat([d, d[:1].detach().expand(pad)]) if pad else d)
-        return Params(torch.stack(rows), torch.cat([p.Cm.reshape(-1) for p in params]),
+        """One row per scene: densities (and kinematic viscosities) padded to ``phases``
+        columns with the scene's first value (a padded phase has alpha = 0 everywhere
+        and adds exact zeros); kinematic viscosities None unless every scene has them."""
+        def pad(d: torch.Tensor) -> torch.Tensor:
+            d = d.reshape(-1)
+            n = phases - d.shape[0]
+            return torch.cat([d, d[:1].detach().expand(n)]) if n else d
+
+        nus = [p.kinematic_viscosity for p in params]
+        nu = None if any(n is None for n in nus) else torch.stack([pad(n) for n in nus])
+        return Params(torch.stack([pad(p.densities) for p in params]),
+                      torch.cat([p.Cm.reshape(-1) for p in params]),
                       torch.cat([p.Dm.reshape(-1) for p in params]),
                       torch.cat([p.viscosity.reshape(-1) for p in params]),
-                      torch.cat([p.gravity.reshape(-1, 3) for p in params]))
+                      torch.cat([p.gravity.reshape(-1, 3) for p in params]), nu)
 
-    def tensors(self) -> tuple[torch.Tensor, ...]:
-        return (self.densities, self.Cm, self.Dm, self.viscosity, self.gravity)
+    def tensors(self) -> tuple[torch.Tensor | None, ...]:
+        return (self.densities, self.Cm, self.Dm, self.viscosity, self.gravity,
+                self.kinematic_viscosity)
 
 
 @dataclass
@@ -313,6 +323,12 @@ class Engine:
         self.table("mix", flags[:, 1], torch.int32)
         self.params0 = Params.stack([Params.from_scene(sc, device, dtype) for sc in scenes], K)
         self._nu_scale = [sc.h * float(sc.sound_speed) for sc in scenes]
+        # viscosity model per scene (0 artificial, 1 laminar); the rows' dynamic
+        # viscosity mu [N] is computed only when a scene uses the laminar model
+        self.table("visc_model", [VISCOSITY_MODELS.index(sc.viscosity_model)
+                                  for sc in scenes], torch.int32)
+        self.laminar = any(sc.viscosity_model == "morris" for sc in scenes)
+        self.buffer("mu", N)
         self._tables0 = self._param_tables(self.params0)
         lo, hi = [], []
         for sc in scenes:
@@ -378,13 +394,20 @@ class Engine:
 
     def _param_tables(self, p: Params) -> dict[str, torch.Tensor]:
         """The kernels' per-scene tables of ``p``: rho_k [B, K], Cm, Dm, nu (viscosity
-        h c_s, rounded per scene as a tensor times a float) [B], gravity [B, 3]."""
+        h c_s, rounded per scene as a tensor times a float) [B], gravity [B, 3], nu_k
+        (the phases' kinematic viscosities, the scenes' own where ``p`` has none)
+        [B, K]."""
         B = self.B
         rho_k = p.densities.reshape(B, -1)
         nu = torch.cat([p.viscosity[b:b + 1] * self._nu_scale[b] for b in range(B)]) \
             if B > 1 else p.viscosity * self._nu_scale[0]
+        nu_k = p.kinematic_viscosity
+        if nu_k is None:
+            nu_k = self.params0.kinematic_viscosity
+        nu_k = nu_k.reshape(B, -1)
         tabs = dict(rho_k=rho_k.contiguous(), Cm=p.Cm.contiguous(), Dm=p.Dm.contiguous(),
-                    nu=nu.contiguous(), gravity=p.gravity.reshape(B, 3).contiguous())
+                    nu=nu.contiguous(), gravity=p.gravity.reshape(B, 3).contiguous(),
+                    nu_k=nu_k.contiguous())
         if not any(v.requires_grad for v in tabs.values()):
             for k, v in tabs.items():
                 ops.cache_view(v, self.V if k == "gravity" else wp.dtype_from_torch(v.dtype))
@@ -777,10 +800,14 @@ class Engine:
         v_div = self.pressure.divergence(c, g, v)
         # 4. non-pressure accelerations -> predicted velocity
         tau = self.mixture.stress(c, g)
+        mu = t["mu"]  # (zeros, read only by laminar scenes)
+        if self.laminar:
+            (mu,) = c.op(self.kf.viscosity, [alpha, tabs["rho_k"], tabs["nu_k"], t["sid"]],
+                         [c.new("mu")])
         (v_star,) = c.op(self.kf.nonpressure, [
             x, v_div, accel, nbr, count, xb, vb, bnbr, bcount, t["vol_b"], rho_hat,
-            rho0, gamma, tau, t["sid"], tabs["gravity"], tabs["nu"], t["mix"], V0, h,
-            sigma, dt,
+            rho0, gamma, tau, t["sid"], tabs["gravity"], tabs["nu"], t["mix"], mu,
+            t["visc_model"], V0, h, sigma, dt,
         ], [c.new("v_star")])
         # 5. pressure
         v_new, kappa_out = self.pressure.density(c, g, v_star, warm)

@@ -37,6 +37,16 @@ model of the paper (``dfmm``), the previous-work baseline of Ren et al. 2014
 (mass-weighted mixture velocity; not volume conserving, see kernels/mixture.py), or
 ``none`` (fractions are advected with the particles and never exchanged)."""
 
+VISCOSITY_MODELS = ("artificial", "morris")
+"""Viscosities selectable by ``Scene(viscosity_model=...)``: the paper's artificial
+viscosity (Eq. 13, constant ``Scene.viscosity`` times h c_s; the default) or the laminar
+SPH viscosity of Morris, Fox & Zhu (1997) with the phases' physical kinematic
+viscosities ``Scene.kinematic_viscosity`` [m^2/s] (see kernels/forces.py)."""
+
+MORRIS_DT_FACTOR = 0.125
+"""The laminar viscosity's explicit stability limit dt <= 0.125 spacing^2 / nu (Morris
+et al. 1997 give 0.125 h'^2 / nu with h' the smoothing length, about the spacing here)."""
+
 MAX_PHASES = 8
 CFL_MAX = 0.6
 """Largest allowed ``dt * speed_scale / spacing`` (Courant number) for the
@@ -211,7 +221,15 @@ class Scene:
         mixture: mixture model, one of :data:`MIXTURES`.
         Cm: separation coefficient of the drift velocity (Eq. 7) [s].
         Dm: diffusion coefficient of the drift velocity (Eq. 7) [m^2/s].
-        viscosity: artificial-viscosity constant alpha of Eq. 13 (dimensionless).
+        viscosity: artificial-viscosity constant alpha of Eq. 13 (dimensionless); read
+            only by ``viscosity_model="artificial"``.
+        viscosity_model: one of :data:`VISCOSITY_MODELS`: ``"artificial"`` (Eq. 13, the
+            default) or ``"morris"`` (laminar viscosity of the physical
+            ``kinematic_viscosity``; the artificial one is then off).
+        kinematic_viscosity: kinematic viscosity nu_k of each phase [m^2/s] (K values,
+            e.g. 1e-6 for water); needed by ``viscosity_model="morris"``, which mixes
+            them as mu_i = sum_k alpha_ik rho_k nu_k; default None (zeros, unused; see
+            :attr:`phase_kinematic_viscosity`).
         sound_speed: c_s of Eq. 13 [m/s]; default 10 x speed_scale.
         gravity: [D] in m/s^2; default -9.81 along the last axis.
         speed_scale: expected largest speed [m/s], used for the CFL check of dt.
@@ -250,6 +268,8 @@ class Scene:
     Cm: float = 0.0
     Dm: float = 0.0
     viscosity: float = 0.01
+    viscosity_model: str = "artificial"
+    kinematic_viscosity: tuple[float, ...] | None = None
     sound_speed: float | None = None
     gravity: tuple[float, ...] | None = None
     speed_scale: float = 1.0
@@ -301,6 +321,12 @@ class Scene:
             raise SceneError(
                 f"solver={self.solver!r} is not known; choose one of {', '.join(SOLVERS)}"
             )
+        if self.viscosity_model not in VISCOSITY_MODELS:
+            raise SceneError(
+                f"viscosity_model={self.viscosity_model!r} is not known; choose one of "
+                f"{', '.join(VISCOSITY_MODELS)}"
+            )
+        self._check_kinematic_viscosity(dens)
         if self.mixture not in MIXTURES:
             raise SceneError(
                 f"mixture={self.mixture!r} is not known; choose one of {', '.join(MIXTURES)}"
@@ -422,11 +448,45 @@ class Scene:
                 f"{CFL_MAX * self.spacing / self.speed_scale:.3g} s"
             )
 
+    def _check_kinematic_viscosity(self, dens: tuple[float, ...]) -> None:
+        """Check ``kinematic_viscosity`` (K floats; None stays None, see
+        :attr:`phase_kinematic_viscosity`) and, for the laminar model, its explicit
+        time-step limit."""
+        nu = self.kinematic_viscosity
+        if nu is None:
+            if self.viscosity_model == "morris":
+                raise SceneError(
+                    "viscosity_model='morris' needs kinematic_viscosity: give each phase's "
+                    f"kinematic viscosity in m^2/s ({len(dens)} values, e.g. water 1e-6)")
+            return
+        vals = tuple(float(c) for c in np.atleast_1d(np.asarray(nu, np.float64)))
+        if len(vals) != len(dens):
+            raise SceneError(f"kinematic_viscosity needs one value per phase ({len(dens)}), "
+                             f"got {len(vals)}")
+        if any(not math.isfinite(c) or c < 0 for c in vals):
+            raise SceneError(f"kinematic_viscosity must be non-negative finite m^2/s, got "
+                             f"{vals}")
+        object.__setattr__(self, "kinematic_viscosity", vals)
+        if self.viscosity_model == "morris" and max(vals) > 0:
+            limit = MORRIS_DT_FACTOR * float(self.spacing) ** 2 / max(vals)
+            if float(self.dt) > limit:
+                raise SceneError(
+                    f"dt={float(self.dt):g} s is above the laminar viscosity's stability "
+                    f"limit {MORRIS_DT_FACTOR} spacing^2 / nu = {limit:.3g} s (nu = "
+                    f"{max(vals):g} m^2/s); use dt <= {limit:.3g} s, a coarser spacing or a "
+                    "smaller kinematic_viscosity")
+
     # derived quantities ---------------------------------------------------------
     @property
     def phase_count(self) -> int:
         """K, the number of phases."""
         return len(self.densities)
+
+    @property
+    def phase_kinematic_viscosity(self) -> tuple[float, ...]:
+        """nu_k of each phase [m^2/s]: ``kinematic_viscosity``, zeros where it is None."""
+        nu = self.kinematic_viscosity
+        return (0.0,) * self.phase_count if nu is None else tuple(nu)
 
     @property
     def particle_count(self) -> int:
@@ -518,7 +578,7 @@ def _rows_bytes(scene: Scene, es: int, max_neighbors: int, max_boundary: int) ->
     capacity and boundary, and the step's input and output states."""
     N, K, D, Nb = scene.capacity, scene.phase_count, scene.dim, scene.boundary_count
     fluid = (
-        es * (9 * 3 + 2 * K + 8 + 9 + 2 * 3 * K + 1)  # vec3 x 9, alpha x 2, scalars x 8,
+        es * (9 * 3 + 2 * K + 9 + 9 + 2 * 3 * K + 1)  # vec3 x 9, alpha x 2, scalars x 9,
         # tau, grad_alpha and drift, err
         + 4 * (max_neighbors + max_boundary + 2)  # nbr, bnbr, count, bcount (int32)
         + 4 * 3  # xf (float32 positions for the grid)

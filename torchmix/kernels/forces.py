@@ -1,13 +1,21 @@
-"""Non-pressure accelerations (paper Eq. 5, 12, 13): gravity, artificial viscosity,
-the divergence of the diffusion stress tau_Dm and the interphase term M_m.
+"""Non-pressure accelerations (paper Eq. 5, 12, 13): gravity, viscosity (the paper's
+artificial viscosity or a physical one), the divergence of the diffusion stress tau_Dm
+and the interphase term M_m.
 
     (div tau)_i = sum_j V_j (tau_i + tau_j) . grad W_ij          V_j = V0 / rho_hat_j
+    artificial (model 0, Eq. 13):
     visc_i      = -sum_j m_j Pi_ij grad W_ij
     Pi_ij       = -2 nu h c_s / (rho_i + rho_j) * min(0, v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2)
+    laminar (model 1, Morris, Fox & Zhu 1997):
+    visc_i      = sum_j m_j (mu_i + mu_j) (x_ij . grad W_ij)
+                        / (rho_i rho_j (|x_ij|^2 + 0.01 h^2)) v_ij
+    mu_i        = sum_k alpha_ik rho_k nu_k     (dynamic viscosity [Pa s], :func:`viscosity`)
 
-The paper prints Eq. 12 with a leading minus; with grad W_ij = grad_i W(x_i - x_j) the
-consistent SPH divergence has a plus, which is what is used here. Boundary particles
-act on viscosity as mirrored fluid (rho_b = rho_i, mass rho0_i V_b, velocity v_b).
+with rho_i = rho0_i rho_hat_i, m_j = V0 rho0_j and nu_k the phases' kinematic viscosities
+[m^2/s]. The paper prints Eq. 12 with a leading minus; with grad W_ij = grad_i W(x_i -
+x_j) the consistent SPH divergence has a plus, which is what is used here. Boundary
+particles act on either viscosity as mirrored fluid (rho_b = rho_i, mass rho0_i V_b,
+mu_b = mu_i, velocity v_b: a no-slip wall moving with v_b).
 """
 
 from types import SimpleNamespace
@@ -27,6 +35,12 @@ def build(s):
     def pi_visc(vij: V, d: V, rho_sum: s, nu_h_cs: s, eps: s) -> s:
         vx = wp.dot(vij, d)
         return -s(2.0) * nu_h_cs / rho_sum * wp.min(vx, s(0.0)) / (wp.dot(d, d) + eps)
+
+    @wp.func
+    def morris(vij: V, d: V, mu_sum: s, rho_prod: s, eps: s) -> V:
+        """The laminar pair term (mu_i + mu_j) / (rho_i rho_j) (d . grad W / (r^2 + eps))
+        v_ij without m_j and the kernel gradient's factor (see :func:`nonpressure_velocity`)."""
+        return (mu_sum / (rho_prod * (wp.dot(d, d) + eps))) * vij
 
     @wp.func
     def nonpressure_velocity(
@@ -52,28 +66,50 @@ def build(s):
         sigma: s,
         dt: s,
         use_mixture: int,
+        mu: wp.array(dtype=s),
+        model: int,
     ) -> V:
-        """v*_i of :func:`nonpressure` with gravity ``g`` and viscosity ``nu`` (h c_s)."""
+        """v*_i of :func:`nonpressure` with gravity ``g`` and, for ``model`` 0, the
+        artificial viscosity ``nu`` (h c_s), for ``model`` 1 the laminar viscosity of the
+        dynamic viscosities ``mu`` [N] (Pa s)."""
         xi = x[i]
         vi = v[i]
         rhoi = rho0[i] * rho_hat[i]
         eps = s(0.01) * h * h
         a = g
-        for n in range(count[i]):
-            j = nbr[i, n]
-            d = xi - x[j]
-            gw = kernel_grad(d, h, sigma)
-            rhoj = rho0[j] * rho_hat[j]
-            p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
-            a -= (V0 * rho0[j] * p) * gw
-            if use_mixture != 0:
-                a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
-        for n in range(bcount[i]):
-            b = bnbr[i, n]
-            d = xi - xb[b]
-            gw = kernel_grad(d, h, sigma)
-            p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
-            a -= (rho0[i] * vol_b[b] * p) * gw
+        if model == 0:
+            for n in range(count[i]):
+                j = nbr[i, n]
+                d = xi - x[j]
+                gw = kernel_grad(d, h, sigma)
+                rhoj = rho0[j] * rho_hat[j]
+                p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
+                a -= (V0 * rho0[j] * p) * gw
+                if use_mixture != 0:
+                    a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
+            for n in range(bcount[i]):
+                b = bnbr[i, n]
+                d = xi - xb[b]
+                gw = kernel_grad(d, h, sigma)
+                p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
+                a -= (rho0[i] * vol_b[b] * p) * gw
+        else:
+            mui = mu[i]
+            for n in range(count[i]):
+                j = nbr[i, n]
+                d = xi - x[j]
+                gw = kernel_grad(d, h, sigma)
+                rhoj = rho0[j] * rho_hat[j]
+                a += (V0 * rho0[j] * wp.dot(d, gw)) * morris(vi - v[j], d, mui + mu[j],
+                                                            rhoi * rhoj, eps)
+                if use_mixture != 0:
+                    a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
+            for n in range(bcount[i]):
+                b = bnbr[i, n]
+                d = xi - xb[b]
+                gw = kernel_grad(d, h, sigma)
+                a += (rho0[i] * vol_b[b] * wp.dot(d, gw)) * morris(vi - vb[b], d, s(2.0) * mui,
+                                                                  rhoi * rhoi, eps)
         if use_mixture != 0:
             a += (s(1.0) - gamma[i]) * (g - accel[i])
         return vi + dt * a
@@ -98,6 +134,8 @@ def build(s):
         gravity: wp.array(dtype=V),
         nu_h_cs: wp.array(dtype=s),
         use_mixture: wp.array(dtype=wp.int32),
+        mu: wp.array(dtype=s),
+        visc_model: wp.array(dtype=wp.int32),
         V0: s,
         h: s,
         sigma: s,
@@ -105,13 +143,33 @@ def build(s):
         v_star_out: wp.array(dtype=V),
     ):
         """v*_i = v_i + dt (g + visc + div tau_Dm + M_m) with the gravity, viscosity
-        (``nu_h_cs`` = viscosity h c_s) and mixture flag of i's scene (tables [B], arrays
-        so that their adjoints are returned)."""
+        (``nu_h_cs`` = viscosity h c_s), mixture flag and viscosity model (0 artificial,
+        1 laminar with the rows' dynamic viscosities ``mu`` [N], Pa s, read only by
+        model 1) of i's scene (tables [B], arrays so that their adjoints are returned)."""
         i = wp.tid()
         b = sid[i]
         v_star_out[i] = nonpressure_velocity(i, x, v, accel, nbr, count, xb, vb, bnbr, bcount,
                                              vol_b, rho_hat, rho0, gamma, tau, gravity[b],
-                                             nu_h_cs[b], V0, h, sigma, dt, use_mixture[b])
+                                             nu_h_cs[b], V0, h, sigma, dt, use_mixture[b], mu,
+                                             visc_model[b])
+
+    @wp.kernel
+    def viscosity(
+        alpha: wp.array2d(dtype=s),
+        rho_k: wp.array2d(dtype=s),
+        nu_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
+        mu_out: wp.array(dtype=s),
+    ):
+        """The dynamic viscosity of the mixture mu_i = sum_k alpha_ik rho_k nu_k [Pa s]
+        (volume-fraction weighted dynamic viscosities) from the scene's phase densities
+        ``rho_k`` [B, K] (kg/m^3) and kinematic viscosities ``nu_k`` [B, K] (m^2/s)."""
+        i = wp.tid()
+        b = sid[i]
+        mu = s(0.0)
+        for k in range(alpha.shape[1]):
+            mu += alpha[i, k] * rho_k[b, k] * nu_k[b, k]
+        mu_out[i] = mu
 
     @wp.kernel
     def advect(
@@ -128,7 +186,7 @@ def build(s):
         x_out[i] = x[i] + dt * vn
         accel_out[i] = (vn - v_old[i]) / dt
 
-    return SimpleNamespace(nonpressure=nonpressure, advect=advect,
+    return SimpleNamespace(nonpressure=nonpressure, advect=advect, viscosity=viscosity,
                            nonpressure_velocity=nonpressure_velocity)
 
 
