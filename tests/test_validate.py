@@ -65,8 +65,7 @@ def test_pressure_reads_the_hydrostatic_gradient():
 
 
 # -- (b) dam break -------------------------------------------------------------------------
-@pytest.mark.parametrize("solver", ["dfsph", "iisph",
-                                    pytest.param("wcsph", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("solver", ["dfsph", "iisph", "wcsph"])
 def test_dam_break_front_speed_within_5_percent(solver):
     """dZ/dT of the surge front within 5 % of Martin & Moyce at a / spacing = 20 (the issue's
     tolerance; at a / spacing = 10 it is 8-12 % slow: see the report)."""
@@ -77,16 +76,16 @@ def test_dam_break_front_speed_within_5_percent(solver):
 
 # -- (c) Rayleigh-Taylor -----------------------------------------------------------------
 def test_rayleigh_taylor_grows_slower_with_viscosity():
-    """Spacing 0.02 m: the interface mode grows exponentially, below the linear theory,
-    and slower with the Morris viscosity nu = 1e-3 than without. Does not hold today
-    (report): within 15 % of the theory (inviscid: about 30 % slow at this spacing)."""
-    inv = V.rayleigh_taylor(0.02, 0.0)
-    visc = V.rayleigh_taylor(0.02, 1e-3)
+    """Spacing 0.04 m: the interface mode grows through the fit window, below the linear
+    theory, and slower with the Morris viscosity nu = 2e-3 than without. Does not hold
+    today (report): within 15 % of the theory (measured 22 % slow inviscid, 47 % slow at
+    nu = 2e-3 at this spacing, worse at 0.02 m)."""
+    inv = V.rayleigh_taylor(0.04, 0.0)
+    visc = V.rayleigh_taylor(0.04, 2e-3)
     assert 0 < visc["rate"] < inv["rate"] < inv["theory"]
     assert visc["rate"] < visc["theory"]
 
 
-@pytest.mark.slow
 def test_cli_writes_a_report(tmp_path):
     assert V.main(["--out", str(tmp_path), "--quick", "--cases", "hydrostatic",
                    "--t-end", "0.2"]) == 0

@@ -89,7 +89,9 @@ def hydrostatic_scene(solver: str, warm: bool, spacing: float, nu: float = SETTL
 def hydrostatic(solver: str = "dfsph", warm: bool = False, spacing: float = 0.02,
                 t_end: float = 1.0, nu: float = SETTLE_NU, height: float = HYDRO_H) -> dict:
     """Settle the column for ``t_end`` s; returns the measurements (see module doc):
-    ``speed_rel`` (max |v| / sqrt(g H) at t_end), ``speed_hist`` (t, max |v|), with
+    ``speed_rel`` (max |v| / sqrt(g H) at t_end), ``speed_rms_rel`` (rms |v| / sqrt(g
+    H)), ``moved`` (mean distance from the start lattice / spacing), ``speed_hist`` (t,
+    max |v|), with
     err = (p - rho g (H - y)) / (rho g H): ``interior_rel`` (largest |row mean of err|
     over the interior's particle rows), ``wall_rel`` (the same over the rows of the floor
     layer and of each side wall's layer, within h of the wall), ``floor_bias`` (mean err
@@ -107,7 +109,10 @@ def hydrostatic(solver: str = "dfsph", warm: bool = False, spacing: float = 0.02
             hist.append((float(st.t), float(st.v.norm(dim=1).max())))
     wall_s = time.perf_counter() - t0
     x = st.x.detach().double().numpy()
-    vmax = float(st.v.norm(dim=1).max())
+    speed = st.v.norm(dim=1).double()
+    vmax = float(speed.max())
+    vrms = float(speed.square().mean().sqrt())
+    moved = float(np.linalg.norm(x - sc.initial_x, axis=1).mean()) / spacing
     p = pressure(sc, st)
     rho = sc.densities[0]
     dx, h = sc.spacing, sc.h
@@ -136,6 +141,7 @@ def hydrostatic(solver: str = "dfsph", warm: bool = False, spacing: float = 0.02
     return {
         "solver": solver + (" warm" if warm else ""), "spacing": dx, "particles": len(x),
         "steps": steps, "wall_s": wall_s, "H": H, "speed_rel": vmax / math.sqrt(G * H),
+        "speed_rms_rel": vrms / math.sqrt(G * H), "moved": moved,
         "speed_hist": np.array(hist),
         "interior_rel": float(np.abs(inner_rows).max()),
         "wall_rel": float(np.abs(wall_rows).max()),
@@ -224,7 +230,7 @@ def rt_scene(spacing: float, nu: float | None, atwood: float = 1 / 3,
     alpha = np.stack([1 - heavy, heavy], 1)
     speed = 1.0
     if dt is None:
-        dt = min(0.4 * spacing / speed, 2e-3)
+        dt = min(0.2 * spacing / speed, 2e-3)
         if nu:
             dt = min(dt, 0.1 * spacing**2 / nu)
     kw = {} if nu is None else dict(viscosity_model="morris", kinematic_viscosity=(nu, nu))
@@ -245,16 +251,8 @@ def rt_amplitude(x: np.ndarray, x0: np.ndarray, band: np.ndarray, L: float) -> f
     return float(2.0 * (dy * np.cos(k * x0[band, 0])).mean())
 
 
-def rayleigh_taylor(spacing: float = 0.02, nu: float | None = 2e-3, t_end: float = 0.8,
-                    atwood: float = 1 / 3, wavelength: float = 0.4, w0: float = 0.05,
-                    fit: tuple[float, float] = (0.01, 0.04)) -> dict:
-    """Seed the linear mode's velocity (w = w0 cos(kx) e^{-k|y - y0|}, divergence free),
-    run to ``t_end`` or until the mode reaches 0.1 wavelength; the growth rate is the
-    slope of log eta_1 (:func:`rt_amplitude`) over the first run of times where eta_1
-    lies in ``fit`` (m), against
-    :func:`rt_growth_rate` (for ``nu`` None: the inviscid rate)."""
-    sc = rt_scene(spacing, nu, atwood, wavelength)
-    L = wavelength
+def _rt_run(sc: Scene, L: float, w0: float, t_end: float, stop: float) -> tuple:
+    """Times and eta_1 of ``sc`` seeded with the mode's velocity of amplitude w0 [m/s]."""
     k = 2 * math.pi / L
     st = sc.initial_state()
     x = st.x.double()
@@ -264,25 +262,47 @@ def rayleigh_taylor(spacing: float = 0.02, nu: float | None = 2e-3, t_end: float
                     1).to(st.v.dtype)
     st = st.replace(v=v)
     x0 = x.numpy()
-    band = np.abs(x0[:, 1] - L) < spacing
+    band = np.abs(x0[:, 1] - L) < sc.spacing
     ts, amps = [0.0], [0.0]
-    t0 = time.perf_counter()
-    while ts[-1] < t_end and abs(amps[-1]) < 0.1 * L:
+    while ts[-1] < t_end - 0.5 * sc.dt and abs(amps[-1]) < stop:
         st = step(st)
         ts.append(float(st.t))
         amps.append(rt_amplitude(st.x.double().numpy(), x0, band, L))
-    ts, amps = np.array(ts), np.array(amps)
-    sel = (amps > fit[0]) & (amps < fit[1])
-    # the first continuous run inside the window
-    idx = np.nonzero(sel)[0]
-    rate = float("nan")
-    if len(idx) >= 3:
-        run = idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
-        if len(run) >= 3:
-            rate = float(np.polyfit(ts[run], np.log(amps[run]), 1)[0])
+    return np.array(ts), np.array(amps)
+
+
+def log_slope_rate(t: np.ndarray, eta: np.ndarray, lo: float, hi: float) -> float:
+    """The slope of log eta over the first continuous run of samples with lo < eta < hi
+    (NaN with fewer than 3 samples, e.g. when eta never reaches lo)."""
+    idx = np.nonzero((eta > lo) & (eta < hi))[0]
+    if len(idx) < 3:
+        return float("nan")
+    run = idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
+    if len(run) < 3:
+        return float("nan")
+    return float(np.polyfit(t[run], np.log(eta[run]), 1)[0])
+
+
+def rayleigh_taylor(spacing: float = 0.02, nu: float | None = 2e-3, t_end: float = 0.8,
+                    atwood: float = 1 / 3, wavelength: float = 0.4, w0: float = 0.05,
+                    fit: tuple[float, float] = (0.01, 0.04)) -> dict:
+    """Seed the linear mode's velocity (w = w0 cos(kx) e^{-k|y - y0|}, divergence free)
+    and run to ``t_end`` or until the mode reaches 0.1 wavelength; the same scene unseeded
+    (the control: the start-up settling of the two layers, which the no-slip walls make
+    non-uniform in x) is subtracted. The growth rate is the slope of log eta_1
+    (:func:`rt_amplitude`, seeded minus control) while it lies in ``fit`` (m)
+    (:func:`log_slope_rate`), against :func:`rt_growth_rate` (``nu`` None: the
+    inviscid rate)."""
+    sc = rt_scene(spacing, nu, atwood, wavelength)
+    L = wavelength
+    t0 = time.perf_counter()
+    ts, seeded = _rt_run(sc, L, w0, t_end, 0.1 * L)
+    _, control = _rt_run(sc, L, 0.0, ts[-1], math.inf)
+    amps = seeded - control[: len(seeded)]
+    rate = log_slope_rate(ts, amps, *fit)
     theory = rt_growth_rate(atwood, L, nu or 0.0)
     return {"spacing": spacing, "nu": nu, "particles": sc.particle_count, "t": ts, "amp": amps,
-            "rate": rate, "theory": theory, "rel": rate / theory - 1.0,
+            "control": control, "rate": rate, "theory": theory, "rel": rate / theory - 1.0,
             "inviscid": rt_growth_rate(atwood, L, 0.0), "wall_s": time.perf_counter() - t0}
 
 
@@ -294,6 +314,12 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _ok(flag: bool) -> str:
@@ -327,9 +353,7 @@ def run_hydrostatic(out: Path, spacings: Sequence[float], lines: list, t_end: fl
     axes[1].set(xlabel="(p - rho g (H - y)) / (rho g H)", ylabel="y [m]",
                 title=f"pressure at t = {t_end:g} s")
     axes[1].legend(fontsize=6, markerscale=4)
-    fig.tight_layout()
-    fig.savefig(out / "hydrostatic.png", dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out / "hydrostatic.png")
     lines += [
         "## (a) Hydrostatic column", "",
         f"2D water column H = {HYDRO_H} m, width {HYDRO_H} m, closed box; started on the "
@@ -344,14 +368,15 @@ def run_hydrostatic(out: Path, spacings: Sequence[float], lines: list, t_end: fl
         "one particle (the per-particle stiffness is noisy). Tolerances (issue 16): speed "
         f"< {TOL_SPEED:.1%} sqrt(g H), interior < {TOL_INTERIOR:.0%}, walls < "
         f"{TOL_WALL:.0%}.", "",
-        "| solver | spacing [m] | N | max speed / sqrt(gH) | interior | walls | floor | "
-        "particle: interior / walls | speed | interior | walls |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| solver | spacing [m] | N | max speed / sqrt(gH) | rms speed | moved / spacing "
+        "| interior | walls | floor | particle: interior / walls | speed | interior | walls |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in res:
         lines.append(
             f"| {r['solver']} | {r['spacing']:g} | {r['particles']} | {r['speed_rel']:.2e} | "
-            f"{r['interior_rel']:.3f} | {r['wall_rel']:.3f} | {r['floor_bias']:+.3f} | "
+            f"{r['speed_rms_rel']:.2e} | {r['moved']:.2f} | {r['interior_rel']:.3f} | "
+            f"{r['wall_rel']:.3f} | {r['floor_bias']:+.3f} | "
             f"{r['interior_particle']:.2f} / {r['wall_particle']:.2f} | "
             f"{_ok(r['speed_rel'] < TOL_SPEED)} | {_ok(r['interior_rel'] < TOL_INTERIOR)} | "
             f"{_ok(r['wall_rel'] < TOL_WALL)} |")
@@ -374,9 +399,7 @@ def run_dam_break(out: Path, n_across: Sequence[int], lines: list) -> list:
             ax.plot(r["T"], r["Z"], label=f"{solver} a/dx={n}")
     ax.set(xlabel="T = t sqrt(2 g / a)", ylabel="Z = z / a", xlim=(0, 3.2), ylim=(1, 4.5))
     ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(out / "dam_break.png", dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out / "dam_break.png")
     lines += [
         "## (b) Dam break surge front", "",
         "2D n^2 = 2 column (a = 0.1 m, 2a tall) in a 5a x 2.5a box, default artificial "
@@ -411,20 +434,21 @@ def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list
             ax.semilogy(r["t"], np.abs(r["amp"]), label=f"{label} dx={sp:g}")
     t = np.linspace(0, 0.8, 50)
     th = rt_growth_rate(1 / 3, 0.4, nu)
-    ax.semilogy(t, 0.002 * np.exp(th * t), "k--", label=f"theory nu={nu:g}: exp({th:.2f} t)")
+    ax.semilogy(t, 0.05 / th * np.sinh(th * t), "k--",
+                label=f"theory nu={nu:g}: (w0/n) sinh({th:.2f} t)")
     ax.set(xlabel="t [s]", ylabel="|eta_1| [m]", ylim=(1e-4, 0.1))
     ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(out / "rayleigh_taylor.png", dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out / "rayleigh_taylor.png")
     lines += [
         "## (c) Rayleigh-Taylor linear growth", "",
         "Heavy over light, Atwood 1/3 (1000 / 2000 kg/m^3), one wavelength lambda = 0.4 m "
         "wide, 0.4 m of each fluid, closed box (no-slip walls under the Morris viscosity); "
-        "dfmm with Cm = Dm = 0. Seeded with the linear mode's velocity (0.05 m/s); the "
-        "growth rate is the slope of log eta_1 (the cos(kx) mode of the vertical "
-        "displacement of the two particle rows at the interface) while 10 mm < eta_1 < "
-        "40 mm (0.1 lambda). Reference: viscous linear "
+        "dfmm with Cm = Dm = 0. Seeded with the linear mode's velocity (0.05 m/s at the "
+        "interface, decaying as e^{-k|y - y0|}); eta_1 is the cos(kx) mode of the vertical "
+        "displacement of the two particle rows at the interface, minus that of the same "
+        "box unseeded (its start-up settling); the growth rate is the slope of log eta_1 "
+        "while 10 mm < eta_1 < 40 mm (0.1 lambda); nan: eta_1 did not grow through that "
+        "window within 0.8 s. Reference: viscous linear "
         "theory for two semi-infinite fluids of equal kinematic viscosity (Chandrasekhar "
         "1961, Sec. 94; `torchmix.validate.rt_growth_rate`, solved numerically; walls and "
         f"finite depth neglected: tanh(k L) = {math.tanh(2 * math.pi):.4f}). Tolerance: "
@@ -480,7 +504,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "Not covered yet: Poiseuille flow, the Taylor-Green vortex and the lid-driven "
         "cavity (Ghia et al. 1982) need periodic domains (or, for the cavity, a driven "
         "lid at Re 100 / 1000 with the laminar viscosity), which torchmix does not have; "
-        "they are not in this report.", "",
+        "they are not in this report. The investigation of the failures is in "
+        "`findings.md` (hand-written, beside this generated report).", "",
     ]
     if "hydrostatic" in cases:
         sp = (0.04, 0.02) if args.quick else (0.04, 0.02, 0.01)
@@ -488,7 +513,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "dambreak" in cases:
         run_dam_break(out, (8, 12) if args.quick else (10, 20, 30), lines)
     if "rt" in cases:
-        run_rt(out, (0.04, 0.02) if args.quick else (0.02, 0.01, 0.005), 2e-3, lines)
+        run_rt(out, (0.04, 0.02) if args.quick else (0.04, 0.02, 0.01), 2e-3, lines)
     lines.append(f"Total time {time.perf_counter() - t0:.0f} s.")
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'report.md'}")

@@ -77,37 +77,28 @@ def build(s):
         rhoi = rho0[i] * rho_hat[i]
         eps = s(0.01) * h * h
         a = g
-        if model == 0:
-            for n in range(count[i]):
-                j = nbr[i, n]
-                d = xi - x[j]
-                gw = kernel_grad(d, h, sigma)
-                rhoj = rho0[j] * rho_hat[j]
+        mui = mu[i]
+        for n in range(count[i]):
+            j = nbr[i, n]
+            d = xi - x[j]
+            gw = kernel_grad(d, h, sigma)
+            rhoj = rho0[j] * rho_hat[j]
+            if model == 0:
                 p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
                 a -= (V0 * rho0[j] * p) * gw
-                if use_mixture != 0:
-                    a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
-            for n in range(bcount[i]):
-                b = bnbr[i, n]
-                d = xi - xb[b]
-                gw = kernel_grad(d, h, sigma)
-                p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
-                a -= (rho0[i] * vol_b[b] * p) * gw
-        else:
-            mui = mu[i]
-            for n in range(count[i]):
-                j = nbr[i, n]
-                d = xi - x[j]
-                gw = kernel_grad(d, h, sigma)
-                rhoj = rho0[j] * rho_hat[j]
+            else:
                 a += (V0 * rho0[j] * wp.dot(d, gw)) * morris(vi - v[j], d, mui + mu[j],
                                                             rhoi * rhoj, eps)
-                if use_mixture != 0:
-                    a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
-            for n in range(bcount[i]):
-                b = bnbr[i, n]
-                d = xi - xb[b]
-                gw = kernel_grad(d, h, sigma)
+            if use_mixture != 0:
+                a += (V0 / rho_hat[j]) * ((tau[i] + tau[j]) * gw)
+        for n in range(bcount[i]):
+            b = bnbr[i, n]
+            d = xi - xb[b]
+            gw = kernel_grad(d, h, sigma)
+            if model == 0:
+                p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
+                a -= (rho0[i] * vol_b[b] * p) * gw
+            else:
                 a += (rho0[i] * vol_b[b] * wp.dot(d, gw)) * morris(vi - vb[b], d, s(2.0) * mui,
                                                                   rhoi * rhoi, eps)
         if use_mixture != 0:
