@@ -64,9 +64,11 @@ sec_bench() {
     step 90 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 --sizes 10000 100000 \
       --warmup 30 --steps 100
   done
-  echo "## new, solve-level graphs only (TORCHMIX_GRAPHS=solve): 2D 10k, 3D 100k"
-  step 90 in_code new env TORCHMIX_GRAPHS=solve $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 \
-    --sizes 10000 100000 --warmup 30 --steps 100
+  if [ "${STEP_ROW:-1}" = 1 ]; then
+    echo "## new, whole-step graphs (TORCHMIX_GRAPHS=step, experimental): 2D 10k, 3D 100k"
+    step 90 in_code new env TORCHMIX_GRAPHS=step $PY -m torchmix.bench --device "$DEVICE" --dims 2 3 \
+      --sizes 10000 100000 --warmup 30 --steps 100
+  fi
   for code in old new; do
     echo "## $code: --paper"
     step 100 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
