@@ -140,7 +140,8 @@ def test_op_kappa(divergence):
     def f(x, v, xb, vb, vol_b, rho_hat, fac):
         return ops.launch(k_dfsph.F64.kappa, c.n, [
             x, v, c.nbr, c.count, xb, vb, c.bnbr, c.bcount, vol_b, rho_hat, fac, c.V0, c.h,
-            c.sigma, c.dt, divergence, sid(c), ones(c.n), ones(1)], [z(c.n), z(1)])[0]
+            c.sigma, c.dt, divergence, sid(c), ones(c.n), ones(1), sid(c), 1],
+            [z(c.n), z(1)])[0]
     assert gradcheck(f, req(c.x, c.v, c.xb, c.vb, c.vol_b, c.rho_hat, factor))
 
 
@@ -276,7 +277,7 @@ def test_op_iisph():
     def jac(x, xb, vol_b, a_p, rho_adv, fac, kappa):
         return ops.launch(k_iisph.F64.jacobi, c.n, _geo(c, x, xb) + [
             vol_b, a_p, rho_adv, fac, kappa, c.V0, c.h, c.sigma, c.dt, p1(0.5), sid(c),
-            ones(c.n), ones(1)], [z(c.n), z(1)])[0]
+            ones(c.n), ones(1), sid(c), 1], [z(c.n), z(1)])[0]
     assert gradcheck(jac, req(c.x, c.xb, c.vol_b, a_p, rho_adv, factor,
                                              _kappa(c, 11)))
 
@@ -287,7 +288,8 @@ def test_op_tait_kappa():
                                        dtype=F64).abs()
     def f(rho_hat, rho0):
         return ops.launch(k_wcsph.F64.tait_kappa, c.n,
-                          [rho_hat, rho0, sid(c), ones(c.n), p1(400.0)], [z(c.n), z(1)])[0]
+                          [rho_hat, rho0, sid(c), ones(c.n), p1(400.0), sid(c), 1],
+                          [z(c.n), z(1)])[0]
     assert gradcheck(f, req(rho_hat, c.rho0))
 
 

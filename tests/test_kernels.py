@@ -561,12 +561,12 @@ def test_dfsph_factor(dim):
 
 
 def _kappa_inputs(c, v, factor, divergence, kappa_out, err_sum, sid=None, live=None,
-                  active=(1,)):
+                  active=(1,), lane=None, lanes=1):
     return [wvec(c.x), wvec(v), warr(c.nbr), warr(c.count), wvec(c.xb), wvec(c.vb),
             warr(c.bnbr), warr(c.bcount), warr(c.vol_b), warr(c.rho_hat), warr(factor),
             c.V0, c.h, c.sigma, c.dt, divergence, SID(c.n) if sid is None else I32(sid),
-            ONES(c.n) if live is None else I32(live), I32(active), warr(kappa_out),
-            warr(err_sum)]
+            ONES(c.n) if live is None else I32(live), I32(active),
+            SID(c.n) if lane is None else I32(lane), lanes, warr(kappa_out), warr(err_sum)]
 
 
 @DIMS
@@ -1038,7 +1038,7 @@ def _jacobi(c, a_p, rho_adv, factor, kappa_in, omega, kappa_out, err_sum, sid=No
         warr(c.vol_b), wvec(a_p), warr(rho_adv), warr(factor), warr(kappa_in), c.V0, c.h,
         c.sigma, c.dt, warr(torch.tensor(omega, dtype=F64)),
         SID(c.n) if sid is None else I32(sid), ONES(c.n) if live is None else I32(live),
-        I32(active), warr(kappa_out), warr(err_sum)])
+        I32(active), SID(c.n), 1, warr(kappa_out), warr(err_sum)])
 
 
 def _jacobi_ref(c, a_p, rho_adv, factor, kappa_in, omega):
@@ -1164,13 +1164,43 @@ def test_error_sums_per_scene_two_scenes(dim):
     c2 = [400.0, 900.0]
     kappa, err = poison(c.n), err_sums(2)
     launch(k_wcsph.F64.tait_kappa, c.n, [warr(c.rho_hat), warr(c.rho0), I32(sid), I32(live),
-                                         warr(torch.tensor(c2, dtype=F64)), warr(kappa),
-                                         warr(err)])
+                                         warr(torch.tensor(c2, dtype=F64)), SID(c.n), 1,
+                                         warr(kappa), warr(err)])
     for b, cb in enumerate(cases):
         k1, e1 = poison(cb.n), err_sums()
         launch(k_wcsph.F64.tait_kappa, cb.n, [warr(cb.rho_hat), warr(cb.rho0), SID(cb.n),
-                                              ONES(cb.n), P1(c2[b], F64), warr(k1),
-                                              warr(e1)])
+                                              ONES(cb.n), P1(c2[b], F64), SID(cb.n), 1,
+                                              warr(k1), warr(e1)])
         wk, we = _tait_ref(cb.rho_hat, cb.rho0, c2[b])
         assert (wk == 0).any() and (wk > 0).any()
         check(b, kappa, err, k1, e1, wk, we)
+
+
+def test_error_lanes_fold_to_the_scene_sums():
+    """The solves' error sums spread over lanes per scene (row i into lane[i], as the
+    engine does on CUDA) fold to each scene's sum; solve_reset clears them."""
+    from torchmix.kernels import solve as k_solve
+
+    cases = [make_case(2, 80), make_case(2, 81)]
+    c, sid = stack(*cases)
+    sid = torch.as_tensor(sid, dtype=torch.int32)
+    ins = [ref.dfsph_factor(cb.x, cb.nbr_mask, cb.xb, cb.bnbr_mask, cb.vol_b, cb.rho0,
+                            cb.gamma, cb.V0, cb.h, cb.sigma) for cb in cases]
+    factor = torch.cat(ins)
+    lanes = 4
+    lane = torch.cat([torch.arange(cb.n, dtype=torch.int32) % lanes for cb in cases])
+    one = err_sums(2)
+    launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, 0, poison(c.n), one, sid=sid,
+                                                 live=torch.ones(c.n, dtype=torch.int32),
+                                                 active=(1, 1)))
+    spread = err_sums(2 * lanes)
+    launch(k_dfsph.F64.kappa, c.n, _kappa_inputs(c, c.v, factor, 0, poison(c.n), spread,
+                                                 sid=sid,
+                                                 live=torch.ones(c.n, dtype=torch.int32),
+                                                 active=(1, 1), lane=lane, lanes=lanes))
+    assert (spread.reshape(2, lanes) > 0).all()  # every lane got some of its scene
+    folded = err_sums(2)
+    wp.launch(k_solve.fold_errors, dim=2, inputs=[lanes, warr(spread), warr(folded)],
+              device=DEV)
+    torch.testing.assert_close(folded, one, rtol=1e-13, atol=0.0)
+    assert (spread == 0).all()  # folded lanes are cleared for the next iteration

@@ -68,6 +68,8 @@ __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GR
 # the loop flag per Jacobi iteration).
 _GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
 USE_GRAPHS: bool = _GRAPHS_ENV != "0"
+ERR_LANES = 32
+"""Error sums per scene on CUDA (the pressure solves' float64 atomics spread over them)."""
 STEP_GRAPHS: bool = _GRAPHS_ENV == "step"
 
 BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
@@ -233,10 +235,12 @@ class _Step:
         a = self.e._t["active"]
         return a.clone() if self.grad else a
 
-    def err_sum(self) -> torch.Tensor:
-        """Where the next launch adds its per-scene errors (read by the stopping rule)."""
-        self.err = self.new("err_sum")
-        return self.err
+    def err_sum(self) -> tuple:
+        """(lane, lanes, sums): the last arguments of a launch that adds its particles'
+        errors into ``lanes`` float64 sums per scene (row i into its scene's lane[i]),
+        which the stopping rule folds per scene."""
+        self.err = self.new("err_lanes")
+        return self.e._t["lane"], self.e.lanes, self.err
 
 
 class Engine:
@@ -345,6 +349,13 @@ class Engine:
         self.table("all_active", np.ones(B), torch.int32)
         self.buffer("it", 1, dtype=torch.int32)
         self.buffer("cond", 1, dtype=torch.int32)
+        # the error sums: ERR_LANES per scene on CUDA, where one address per scene made a
+        # large scene's atomics serialise (docs/benchmarks.md); one on the CPU, whose
+        # sequential atomics then add in row order (the floats of the code before)
+        self.lanes = ERR_LANES if device.type == "cuda" else 1
+        local = np.arange(N) - np.repeat(np.asarray(self.starts), self.counts)
+        self.table("lane", local % self.lanes, torch.int32)
+        self.buffer("err_lanes", B * self.lanes, dtype=torch.float64)
         self.buffer("err_sum", B, dtype=torch.float64)
         self.buffer("counts", B, dtype=torch.float64)  # active rows per scene (_set_rows)
         # per solve (0 divergence, 1 density): iterations, final error, 1 if not finite
@@ -512,11 +523,12 @@ class Engine:
         tol, min_it, max_it = rule
 
         def reset() -> None:
-            self.control(k_solve.solve_reset, self.B, [], [t["err_sum"], t["it"], t["active"],
-                                                           stats])
+            self.control(k_solve.solve_reset, self.B, [self.lanes], [
+                t["err_lanes"], t["err_sum"], t["it"], t["active"], stats])
 
         def test() -> None:
-            self.control(k_solve.converge, 1, [c.err, t["counts"], tol, min_it, max_it,
+            self.control(k_solve.fold_errors, self.B, [self.lanes, c.err], [t["err_sum"]])
+            self.control(k_solve.converge, 1, [t["err_sum"], t["counts"], tol, min_it, max_it,
                                                t["it"], t["active"], stats], [t["cond"]])
 
         if body is None:  # one test, no iterations (WCSPH records its error)

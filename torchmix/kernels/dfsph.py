@@ -250,11 +250,15 @@ def build(s):
         sid: wp.array(dtype=wp.int32),
         live: wp.array(dtype=wp.int32),
         active: wp.array(dtype=wp.int32),
+        lane: wp.array(dtype=wp.int32),
+        lanes: int,
         kappa_out: wp.array(dtype=s),
         err_sum: wp.array(dtype=wp.float64),
     ):
         """Stiffness kappa_i of one Jacobi iteration; the error it corrects goes into
-        its scene's float64 ``err_sum`` (read and cleared by ``solve.converge``).
+        its scene's float64 sums, ``err_sum[sid * lanes + lane[i]]`` (``lanes`` slots per
+        scene, so that the atomics of a large scene spread; ``solve.fold_errors`` adds
+        them up in a fixed order).
         kappa = 0 in scenes whose solve is over (``active`` 0) and in rows not emitted.
 
         divergence = 0: density solve, error = max(rho_hat + dt Drho_hat/Dt - 1, 0).
@@ -267,7 +271,7 @@ def build(s):
             ke = kappa_error(i, x, v, nbr, count, xb, vb, bnbr, bcount, vol_b, rho_hat,
                              dfsph_factor, V0, h, sigma, dt, divergence)
             kap = ke[0]
-            wp.atomic_add(err_sum, b, wp.float64(ke[1]))
+            wp.atomic_add(err_sum, b * lanes + lane[i], wp.float64(ke[1]))
         kappa_out[i] = kap
 
     @wp.kernel

@@ -51,14 +51,31 @@ def build(s):
 
 
 @wp.kernel
+def fold_errors(lanes: int, err_lanes: wp.array(dtype=wp.float64),
+                err_sum: wp.array(dtype=wp.float64)):
+    """err_sum[b] = scene b's ``lanes`` error sums added in order, which it clears
+    (dim = B)."""
+    b = wp.tid()
+    acc = wp.float64(0.0)
+    for k in range(lanes):
+        acc += err_lanes[b * lanes + k]
+        err_lanes[b * lanes + k] = wp.float64(0.0)
+    err_sum[b] = acc
+
+
+@wp.kernel
 def solve_reset(
+    lanes: int,
+    err_lanes: wp.array(dtype=wp.float64),
     err_sum: wp.array(dtype=wp.float64),
     it: wp.array(dtype=wp.int32),
     active: wp.array(dtype=wp.int32),
     stats: wp.array2d(dtype=wp.float64),
 ):
-    """Start a solve: every scene active, iteration 0, sums and stats 0."""
+    """Start a solve: every scene active, iteration 0, error lanes, sums and stats 0."""
     b = wp.tid()
+    for k in range(lanes):
+        err_lanes[b * lanes + k] = wp.float64(0.0)
     err_sum[b] = wp.float64(0.0)
     active[b] = 1
     stats[0, b] = wp.float64(0.0)

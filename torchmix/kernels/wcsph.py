@@ -19,11 +19,14 @@ def build(s):
         sid: wp.array(dtype=wp.int32),
         live: wp.array(dtype=wp.int32),
         c2: wp.array(dtype=s),
+        lane: wp.array(dtype=wp.int32),
+        lanes: int,
         kappa_out: wp.array(dtype=s),
         err_sum: wp.array(dtype=wp.float64),
     ):
         """kappa = p / rho^2 from the Tait equation with the squared sound speed ``c2``
-        [B] of i's scene; max(rho_hat - 1, 0) goes into the scene's ``err_sum``."""
+        [B] of i's scene; max(rho_hat - 1, 0) goes into the scene's sums
+        (``err_sum[sid * lanes + lane[i]]``, as dfsph.kappa)."""
         i = wp.tid()
         if live[i] == 0:
             kappa_out[i] = s(0.0)
@@ -34,7 +37,7 @@ def build(s):
         p = wp.max(rho0[i] * c2[b] / s(7.0) * (r7 - s(1.0)), s(0.0))
         rho = rho0[i] * r
         kappa_out[i] = p / (rho * rho)
-        wp.atomic_add(err_sum, b, wp.float64(wp.max(r - s(1.0), s(0.0))))
+        wp.atomic_add(err_sum, b * lanes + lane[i], wp.float64(wp.max(r - s(1.0), s(0.0))))
 
     return SimpleNamespace(tait_kappa=tait_kappa)
 

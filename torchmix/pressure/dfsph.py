@@ -81,8 +81,8 @@ class DFSPH(PressureSolver):
         def kappa_test() -> None:
             kap_in[1] = state["v"]
             (state["kappa"], _) = c.op(kp.kappa, kap_in + [
-                int(divergence), sid, c.live, c.active(),
-            ], [c.new("kappa"), c.err_sum()])
+                int(divergence), sid, c.live, c.active(), *c.err_sum()[:2],
+            ], [c.new("kappa"), c.err])
 
         def iteration() -> None:
             scratch = c.new("kappa_sum") if c.grad else t["kappa_sum"]

@@ -35,8 +35,8 @@ class IISPH(PressureSolver):
             ], [c.new("a_p")])
             (state["next"], _) = c.op(ki.jacobi, geo + [
                 state["a_p"], rho_adv, g["factor"], state["kappa"], e.V0, e.h, e.sigma, dt,
-                self.omega, t["sid"], c.live, c.active(),
-            ], [c.new("kappa_next"), c.err_sum()])
+                self.omega, t["sid"], c.live, c.active(), *c.err_sum()[:2],
+            ], [c.new("kappa_next"), c.err])
 
         def iteration() -> None:
             # the scenes still iterating take the update the test did not stop

@@ -37,8 +37,8 @@ class WCSPH(PressureSolver):
 
         def equation_of_state() -> None:
             (state["kappa"], _) = c.op(self.kw.tait_kappa, [
-                g["rho_hat"], g["rho0"], t["sid"], c.live, self.c2,
-            ], [c.new("kappa"), c.err_sum()])
+                g["rho_hat"], g["rho0"], t["sid"], c.live, self.c2, *c.err_sum()[:2],
+            ], [c.new("kappa"), c.err])
 
         e.solve(c, "density", (self.tol_den, self.zero, self.zero), equation_of_state, None)
         (v,) = c.op(e.kp.apply_pressure, [
