@@ -142,3 +142,42 @@ def test_gradient_wrt_kinematic_viscosity_through_steps():
     p = engine.Params(p0.densities, p0.Cm, p0.Dm, p0.viscosity, p0.gravity)
     out = engine.step_frame(eng, frame, p)
     torch.testing.assert_close(out.v, engine.step_frame(eng, frame, p0).v, rtol=0, atol=0)
+
+
+def test_simulator_learns_the_kinematic_viscosity():
+    """Simulator.kinematic_viscosity is a parameter: d loss / d nu_k through a Morris
+    rollout equals a central finite difference (float64), and the batched Simulator's
+    per-scene rows give each scene's own gradient."""
+    opts = dict(tol_density=0.0, tol_divergence=0.0, min_iterations=1, max_iterations=3,
+                spacing=0.08, viscosity_model="morris", kinematic_viscosity=(2e-3, 5e-3))
+    sc = _dam(**opts)
+    sim = tm.Simulator(sc)
+    s0 = _run(sc, steps=2, dtype=F64)
+    w = torch.linspace(-1.0, 1.0, s0.v.numel(), dtype=F64).reshape(s0.v.shape)
+
+    def loss(nu=None):
+        if nu is not None:
+            sim.kinematic_viscosity.data.copy_(nu)
+        return (sim(s0, steps=2).v * w).sum()
+
+    nu0 = sim.kinematic_viscosity.detach().clone()
+    loss(nu0).backward()
+    grad = sim.kinematic_viscosity.grad.clone()
+    assert grad.abs().min() > 0
+    eps = 1e-6
+    for k in range(2):
+        e = torch.zeros(2, dtype=F64)
+        e[k] = eps
+        with torch.no_grad():
+            fd = (loss(nu0 + e) - loss(nu0 - e)) / (2 * eps)
+        torch.testing.assert_close(grad[k], fd, rtol=1e-4, atol=1e-9)
+    sim.kinematic_viscosity.data.copy_(nu0)
+    # the batched Simulator: scene 0's row equals the scene's own gradient
+    other = _dam(**{**opts, "kinematic_viscosity": (1e-3, 3e-3)})
+    batch = tb.BatchedScene.from_scenes([sc, other])
+    bsim = tb.Simulator(batch)
+    bs = batch.stack([s0, _run(other, steps=2, dtype=F64)])
+    out = bsim(bs, steps=2)
+    (out.v[batch.rows(0)] * w).sum().backward()
+    torch.testing.assert_close(bsim.kinematic_viscosity.grad[0], grad, rtol=1e-9, atol=1e-15)
+    assert (bsim.kinematic_viscosity.grad[1] == 0).all()

@@ -211,8 +211,10 @@ class Simulator(torch.nn.Module):
     Parameters (``nn.Parameter``, float64, one row per scene): ``densities`` [B, K]
     kg/m^3 (K the batch's largest phase count; a scene's missing phases are padded
     with its first density and have no effect), ``Cm`` [B] s, ``Dm`` [B] m^2/s,
-    ``viscosity`` [B] (dimensionless) and ``gravity`` [B, D] m/s^2. A loss on the
-    returned state backpropagates to them and to the input state.
+    ``viscosity`` [B] (dimensionless), ``gravity`` [B, D] m/s^2 and
+    ``kinematic_viscosity`` [B, K] m^2/s (where a scene has ``viscosity_model="morris"``,
+    else None). A loss
+    on the returned state backpropagates to them and to the input state.
     """
 
     def __init__(self, batch: BatchedScene) -> None:
@@ -226,6 +228,9 @@ class Simulator(torch.nn.Module):
         self.Dm = torch.nn.Parameter(p.Dm.clone())
         self.viscosity = torch.nn.Parameter(p.viscosity.clone())
         self.gravity = torch.nn.Parameter(p.gravity[:, : batch.dim].clone())
+        self.kinematic_viscosity = None  # a parameter where a scene's model reads it
+        if any(sc.viscosity_model == "morris" for sc in batch.scenes):
+            self.kinematic_viscosity = torch.nn.Parameter(p.kinematic_viscosity.clone())
 
     def params(self, state: BatchedState) -> Params:
         """The parameters on the state's device and dtype (differentiable)."""
@@ -233,7 +238,8 @@ class Simulator(torch.nn.Module):
             return t.to(device=state.device, dtype=state.dtype)
 
         g = torch.nn.functional.pad(cv(self.gravity), (0, 3 - self.batch.dim))
-        return Params(cv(self.densities), cv(self.Cm), cv(self.Dm), cv(self.viscosity), g)
+        nu = None if self.kinematic_viscosity is None else cv(self.kinematic_viscosity)
+        return Params(cv(self.densities), cv(self.Cm), cv(self.Dm), cv(self.viscosity), g, nu)
 
     def forward(self, state: BatchedState, steps: int = 1, *, checkpoint: bool = False,
                 pressure_gradient: str = "unrolled") -> BatchedState:

@@ -90,7 +90,8 @@ class Simulator(torch.nn.Module):
     """A scene's solver as an ``nn.Module`` whose physical parameters are tensors.
 
     Parameters (``nn.Parameter``, float64): ``densities`` [K] kg/m^3, ``Cm`` [s],
-    ``Dm`` [m^2/s], ``viscosity`` (dimensionless) and ``gravity`` [D] m/s^2. Changing
+    ``Dm`` [m^2/s], ``viscosity`` (dimensionless), ``gravity`` [D] m/s^2 and
+    ``kinematic_viscosity`` [K] m^2/s (with ``viscosity_model="morris"``, else None). Changing
     them (e.g. ``sim.Cm.data.fill_(0.01)``) changes the physics of the next call, and
     a loss on the returned state backpropagates to them (and to the input state).
 
@@ -109,11 +110,15 @@ class Simulator(torch.nn.Module):
         self.Dm = torch.nn.Parameter(torch.tensor(scene.Dm, dtype=f))
         self.viscosity = torch.nn.Parameter(torch.tensor(scene.viscosity, dtype=f))
         self.gravity = torch.nn.Parameter(torch.tensor(scene.gravity, dtype=f))
+        self.kinematic_viscosity = None  # a parameter where the model reads it
+        if scene.viscosity_model == "morris":
+            self.kinematic_viscosity = torch.nn.Parameter(
+                torch.tensor(scene.phase_kinematic_viscosity, dtype=f))
 
     def params(self, state: State) -> Params:
         """The parameters on the state's device and dtype (differentiable)."""
         return Params.make(self.densities, self.Cm, self.Dm, self.viscosity, self.gravity,
-                           state.device, state.dtype)
+                           state.device, state.dtype, self.kinematic_viscosity)
 
     def initial_state(self, device: Any = "cpu", dtype: Any = None) -> State:
         return self.scene.initial_state(device=device, dtype=dtype)
