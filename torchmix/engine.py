@@ -368,6 +368,13 @@ class Engine:
         self.table("band", [_vec3(f.acceleration) if f else (0.0,) * 3 for f in bf])
         self.table("band_axis", [f.axis if f else -1 for f in bf], torch.int32)
         self.table("band_at", [f.at if f else 0.0 for f in bf])
+        # Scene.hydrostatic_reference: axis (-1: none), (at, width, fraction) and the
+        # (below, above) reference densities
+        hr = [sc.hydrostatic_reference for sc in scenes]
+        self.href = any(r is not None for r in hr)
+        self.table("href_axis", [r.axis if r else -1 for r in hr], torch.int32)
+        self.table("href", [(r.at, r.width, r.fraction) if r else (0.0,) * 3 for r in hr])
+        self.table("href_rho", [(*r.densities, 0.0) if r else (1.0, 1.0, 0.0) for r in hr])
         # the pressure solves' floor: 0 (pressure only pushes) or, with
         # Scene.negative_pressure, -1e30 (a closed, filled domain: it pulls too)
         self.table("pressure_floor", [-1e30 if sc.negative_pressure else 0.0 for sc in scenes])
@@ -896,6 +903,10 @@ class Engine:
             t["band_axis"], t["band_at"], tabs["nu"], t["mix"], mu,
             t["visc_model"], V0, h, sigma, dt,
         ], [c.new("v_star")])
+        if self.href:  # Scene.hydrostatic_reference: its weight as a body force
+            (v_star,) = c.op(self.kf.hydrostatic_reference, [
+                x, rho0, t["sid"], tabs["gravity"], t["href_axis"], t["href"], t["href_rho"], dt,
+                v_star], [c.new("v_star")])
         if self.wall_lift:  # the walls' hydrostatic pressure (Scene.wall_pressure)
             (v_star,) = c.op(self.kp.wall_lift, [gamma, lift, dt, v_star], [c.new("v_star")])
         # 5. pressure

@@ -257,6 +257,63 @@ class BandForce:
         object.__setattr__(self, "at", at)
 
 
+@dataclass(frozen=True)
+class HydrostaticReference:
+    """A reference stratification whose hydrostatic pressure is taken out of the
+    pressure solve and applied as a body force instead (a perturbation-pressure
+    splitting, exact in the continuum): the fluid at x gets the extra acceleration
+    ``-fraction * g * rho_ref(x[axis]) / rho0_i`` (g = ``Scene.gravity``, rho0_i the
+    particle's rest density), with rho_ref ramping linearly from ``densities[0]``
+    (below ``at - width``) to ``densities[1]`` (above ``at + width``). For a layered
+    fluid at rest in the reference state each phase's weight is then (``fraction`` of
+    it) balanced by the body force and the solve carries only ``1 - fraction`` of the
+    hydrostatic pressure. Why: the SPH pressure force of the symmetric form under a
+    pressure p acts on a particle lattice like an elastic solid of shear modulus
+    about 0.03 p (docs/validation/findings.md), which under the hydrostatic pressure
+    of a deep layer outweighs a Rayleigh-Taylor instability's buoyancy at any spacing.
+    It acts on the mixture's momentum only (as :class:`BandForce`). ``width`` (> 0,
+    about the kernel support h) spreads the reference's jump so that the buoyancy of a
+    displaced interface row is continuous in its displacement.
+
+    Attributes:
+        axis: the axis of the stratification (normally the gravity axis).
+        at: the reference interface's coordinate along ``axis`` [m].
+        densities: (below, above) reference densities [kg/m^3].
+        width: half-width of the ramp [m].
+        fraction: share of the reference's hydrostatic pressure moved into the body
+            force, in [0, 1] (1 - fraction stays with the solve: a pushing-only solve
+            needs a little positive pressure to resist expansion).
+    """
+
+    axis: int
+    at: float
+    densities: tuple[float, float]
+    width: float
+    fraction: float = 1.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.axis, bool) or not isinstance(self.axis, (int, np.integer)) \
+                or not 0 <= int(self.axis) <= 2:
+            raise SceneError(f"hydrostatic_reference.axis must be 0, 1 or 2, got {self.axis!r}")
+        object.__setattr__(self, "axis", int(self.axis))
+        dens = tuple(float(d) for d in self.densities)
+        if len(dens) != 2 or not all(math.isfinite(d) and d > 0 for d in dens):
+            raise SceneError(f"hydrostatic_reference.densities must be 2 positive kg/m^3 "
+                             f"(below, above), got {self.densities!r}")
+        object.__setattr__(self, "densities", dens)
+        for name, lo_ok in (("at", None), ("width", 0.0), ("fraction", 0.0)):
+            val = float(getattr(self, name))
+            if not math.isfinite(val) or (lo_ok is not None and not val >= lo_ok):
+                raise SceneError(f"hydrostatic_reference.{name} must be a finite number"
+                                 f"{'' if lo_ok is None else ' >= 0'}, got {val!r}")
+            object.__setattr__(self, name, val)
+        if self.width <= 0:
+            raise SceneError(f"hydrostatic_reference.width must be > 0 m, got {self.width!r}")
+        if self.fraction > 1:
+            raise SceneError(f"hydrostatic_reference.fraction must be in [0, 1], got "
+                             f"{self.fraction!r}")
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """Static description of a multiphase SPH simulation (immutable).
@@ -311,6 +368,9 @@ class Scene:
         body_force: a driving body force besides ``gravity``
             (:class:`BandForce`: an acceleration whose sign flips across a plane, as in
             reverse Poiseuille flow), or None.
+        hydrostatic_reference: a :class:`HydrostaticReference` (a reference
+            stratification's hydrostatic pressure moved from the solve into a body
+            force), or None (the default).
         no_slip: one of :data:`NO_SLIP`, where the laminar viscosity
             (``viscosity_model="morris"``) puts the walls' no-slip: ``"particles"`` (the
             default: each wall particle lends its own velocity, so the fluid sticks at the
@@ -370,6 +430,7 @@ class Scene:
     warm_start: bool = False
     periodic: tuple[bool, ...] | None = None
     body_force: BandForce | None = None
+    hydrostatic_reference: HydrostaticReference | None = None
     negative_pressure: bool = False
     no_slip: str = "particles"
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
@@ -509,6 +570,10 @@ class Scene:
                 raise SceneError(f"bodies[{i}].x must have {D} columns for dim={D}")
         self._check_periodic(D, lo, hi, x0)
         self._check_body_force(D, lo, hi)
+        hr = self.hydrostatic_reference
+        if hr is not None and (not isinstance(hr, HydrostaticReference) or hr.axis >= D):
+            raise SceneError(f"hydrostatic_reference must be a torchmix.HydrostaticReference "
+                             f"with an axis of the {D}D scene, or None; got {hr!r}")
         set_(self, "emitters", tuple(self.emitters))
         for i, em in enumerate(self.emitters):
             if em.dim != D or len(em.alpha) != len(dens):

@@ -138,6 +138,36 @@ def build(s):
         return a
 
     @wp.kernel
+    def hydrostatic_reference(
+        x: wp.array(dtype=V),
+        rho0: wp.array(dtype=s),
+        sid: wp.array(dtype=wp.int32),
+        gravity: wp.array(dtype=V),
+        href_axis: wp.array(dtype=wp.int32),
+        href: wp.array(dtype=V),
+        href_rho: wp.array(dtype=V),
+        dt: s,
+        v: wp.array(dtype=V),
+        v_out: wp.array(dtype=V),
+    ):
+        """v_out_i = v_i - dt fraction g rho_ref(x_i) / rho0_i in scenes with a
+        :class:`torchmix.scene.HydrostaticReference` (``href_axis`` [B] its axis, -1:
+        none; ``href`` [B] (at, width, fraction); ``href_rho`` [B] (below, above, 0)),
+        rho_ref ramping linearly over [at - width, at + width]; v_out_i = v_i elsewhere
+        (``v_out`` may be ``v``)."""
+        i = wp.tid()
+        b = sid[i]
+        ax = href_axis[b]
+        if ax >= 0:
+            r = href[b]
+            rr = href_rho[b]
+            ramp = wp.clamp((x[i][ax] - r[0] + r[1]) / (s(2.0) * r[1]), s(0.0), s(1.0))
+            rref = rr[0] + (rr[1] - rr[0]) * ramp
+            v_out[i] = v[i] - (dt * r[2] * rref / rho0[i]) * gravity[b]
+        else:
+            v_out[i] = v[i]
+
+    @wp.kernel
     def nonpressure(
         x: wp.array(dtype=V),
         v: wp.array(dtype=V),
@@ -304,7 +334,7 @@ def build(s):
 
     return SimpleNamespace(nonpressure=nonpressure, advect=advect, viscosity=viscosity,
                            nonpressure_velocity=nonpressure_velocity, body_accel=body_accel,
-                           wall_velocity=wall_velocity,
+                           wall_velocity=wall_velocity, hydrostatic_reference=hydrostatic_reference,
                            wrap_axis=wrap_axis)
 
 
