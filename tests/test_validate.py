@@ -96,15 +96,41 @@ def test_dam_break_front_speed_within_5_percent(solver):
 
 # -- (c) Rayleigh-Taylor -----------------------------------------------------------------
 def test_rayleigh_taylor_viscous_growth_within_15_percent():
-    """Spacing 0.04 m: the interface mode grows through the fit window; with the Morris
-    viscosity nu = 2e-3 its rate is within 15 % of viscous linear theory (issue 16's
-    tolerance; measured -3.8 % since Morris et al.'s regulariser 0.0025 h^2 replaced 0.01
-    h^2, -47 % before), and below the theory without viscosity (measured 22 % slow
-    inviscid: see the report)."""
-    inv = V.rayleigh_taylor(0.04, 0.0)
-    visc = V.rayleigh_taylor(0.04, 2e-3)
-    assert abs(visc["rel"]) < V.TOL_RT
-    assert 0 < inv["rate"] < inv["theory"]
+    """Spacing 0.04 and 0.02 m, the periodic case with the hydrostatic reference
+    (``rt_scene``): with the Morris viscosity nu = 2e-3 the A sinh(n t) growth rate in
+    10-30 mm is within 15 % of viscous linear theory (issue 16's tolerance; measured
+    -9.2 % / -8.2 %). The earlier closed square box with the full hydrostatic pressure
+    in the solve misses it (measured -82 % at 0.02 m: the lattice's elasticity,
+    docs/validation/findings.md)."""
+    for sp in (0.04, 0.02):
+        r = V.rayleigh_taylor(sp, 2e-3)
+        assert abs(r["rel"]) < V.TOL_RT, (sp, r["rel"])
+    before = V.rayleigh_taylor(0.02, 2e-3, layout="closed")
+    assert not before["rate"] > (1 - V.TOL_RT) * before["theory"]
+
+
+def test_rayleigh_taylor_lattice_elasticity():
+    """Why the reference is needed: equal densities (Atwood 0, no buoyancy), the
+    interface mode seeded at 0.05 m/s on the hexagonal lattice at 0.04 m. With the
+    full hydrostatic pressure in the solve the mode oscillates back (the lattice is an
+    elastic solid, shear modulus about 0.03 p: measured eta_1 back through 0 before
+    0.45 s, the same at 0.02 and 0.01 m); with the hydrostatic pressure moved into the
+    body force (``HydrostaticReference``) it keeps moving (no restoring force: eta_1
+    at 0.3 s stays above 70 % of w0 t)."""
+    import math
+    import numpy as np
+    from torchmix.validate import _rt_run, rt_scene
+
+    out = {}
+    for ref in (0.0, 1.0):
+        sc, L, y0 = rt_scene(0.04, 0.0, atwood=0.0, reference=ref)
+        t, eta = _rt_run(sc, L, y0, 0.05, 0.45, math.inf)
+        out[ref] = (t, eta)
+    t, eta = out[0.0]
+    assert eta.max() > 0 and (eta[t > 0.1] < 0).any()  # held and sent back
+    t, eta = out[1.0]
+    i = int(np.argmin(abs(t - 0.3)))
+    assert eta[i] > 0.7 * 0.05 * t[i]
 
 
 def test_cli_writes_a_report(tmp_path):

@@ -10,7 +10,8 @@ its reference and over 2-3 particle spacings (``--quick``: CI-sized, the coarse 
   interior (2 %) and next to the walls (5 %). Reference: hydrostatics.
 * **dambreak** — the 2D n^2 = 2 dam break's surge front against Martin & Moyce (1952)
   (:mod:`torchmix.validation`): the front speed dZ/dT within 5 %, for every solver.
-* **rayleigh_taylor** — heavy over light (Atwood 1/3, one wavelength) with the laminar
+* **rayleigh_taylor** — heavy over light (Atwood 1/3, one wavelength, periodic in x, the
+  hydrostatic pressure as a body force: :func:`rt_scene`) with the laminar
   viscosity at a physical kinematic viscosity: the linear growth rate of the interface
   mode against viscous linear theory (:func:`rt_growth_rate`, two semi-infinite fluids
   of equal kinematic viscosity, Chandrasekhar 1961 Sec. 94), solved numerically here.
@@ -263,29 +264,73 @@ def rt_growth_rate(atwood: float, wavelength: float, nu: float, g: float = G) ->
     return 0.5 * (lo + hi)
 
 
+RT_FIT = (0.01, 0.03)
+"""The window of eta_1 [m] the growth rate is fitted in (0.025-0.075 wavelength, k eta_1
+<= 0.47: beyond it the mode saturates, see docs/validation/findings.md)."""
+
+
 def rt_scene(spacing: float, nu: float | None, atwood: float = 1 / 3,
-             wavelength: float = 0.4, dt: float | None = None) -> Scene:
-    """One wavelength wide, a wavelength of each fluid; heavy (phase 1) above light
-    (phase 0), interface at y = wavelength; ``nu`` None: the default artificial
-    viscosity, else the laminar one with nu for both phases. dfmm with Cm = Dm = 0."""
-    L = wavelength
+             wavelength: float = 0.4, dt: float | None = None, layout: str = "periodic",
+             reference: float = 1.0) -> tuple[Scene, float, float]:
+    """Heavy (phase 1) over light (phase 0), a wavelength of each; ``nu`` None: the
+    default artificial viscosity, else the laminar one with nu for both phases; dfmm
+    with Cm = Dm = 0. Returns (scene, period L [m], interface height y0 [m]).
+
+    ``layout="periodic"`` (the validation case): periodic along x, one period of the
+    hexagonal lattice of rest density (:func:`torchmix.scenes.hexagonal_spacing`, L the
+    whole cells nearest ``wavelength``), walls below and above (the lattice continued),
+    and ``reference`` of the two layers' hydrostatic pressure moved from the pressure
+    solve into a body force (:class:`torchmix.scene.HydrostaticReference`, ramp
+    half-width h = 2 spacings): under the full hydrostatic pressure the SPH lattice is
+    an elastic solid that holds the interface (docs/validation/findings.md).
+    ``layout="closed"``: the earlier case, a closed box on the square lattice, the
+    full hydrostatic pressure in the solve (``reference`` ignored)."""
+    from .scene import Boundary, HydrostaticReference, lattice_rest_volume
+
     rho_l = 1000.0
     rho_h = rho_l * (1 + atwood) / (1 - atwood)
-    x = scenes.lattice_block((0.0, 0.0), (L, 2 * L), spacing)
-    heavy = (x[:, 1] > L).astype(np.float64)
+    h = 2.0 * spacing
+    kw = {} if nu is None else dict(viscosity_model="morris", kinematic_viscosity=(nu, nu))
+    pad = 2.5 * spacing
+    if layout == "closed":
+        L, H = wavelength, 2 * wavelength
+        y0 = wavelength
+        x = scenes.lattice_block((0.0, 0.0), (L, H), spacing)
+        boundary = scenes.box_boundary((0.0, 0.0), (L, H), spacing)
+        domain = ((-pad, -pad), (L + pad, H + pad))
+    elif layout == "periodic":
+        a = scenes.hexagonal_spacing(spacing)
+        ay = a * math.sqrt(3.0) / 2.0
+        nx, nb = int(round(wavelength / a)), int(round(wavelength / ay))
+        L, H, y0 = nx * a, 2 * nb * ay, nb * ay
+
+        def rows(j):
+            jj, ii = np.meshgrid(j, np.arange(nx), indexing="ij")
+            return np.stack([((ii + 0.5 + 0.5 * (jj % 2)) * a % L).ravel(),
+                             ((jj + 0.5) * ay).ravel()], 1)
+
+        x = rows(np.arange(2 * nb))
+        wall = rows(np.r_[np.arange(-4, 0), np.arange(2 * nb, 2 * nb + 4)])
+        wall = wall[(wall[:, 1] > -2 * spacing) & (wall[:, 1] < H + 2 * spacing)]
+        boundary = Boundary.from_points(wall, h, volume=lattice_rest_volume(spacing, h, 2))
+        domain = ((0.0, -pad), (L, H + pad))
+        kw["periodic"] = (True, False)
+        if reference:
+            kw["hydrostatic_reference"] = HydrostaticReference(1, y0, (rho_l, rho_h), h,
+                                                               reference)
+    else:
+        raise ValueError(f"layout must be 'periodic' or 'closed', got {layout!r}")
+    heavy = (x[:, 1] > y0).astype(np.float64)
     alpha = np.stack([1 - heavy, heavy], 1)
     speed = 1.0
     if dt is None:
         dt = min(0.2 * spacing / speed, 2e-3)
         if nu:
             dt = min(dt, 0.1 * spacing**2 / nu)
-    kw = {} if nu is None else dict(viscosity_model="morris", kinematic_viscosity=(nu, nu))
-    pad = 2.5 * spacing
-    return Scene(dim=2, densities=(rho_l, rho_h), spacing=spacing, dt=dt,
-                 domain=((-pad, -pad), (L + pad, 2 * L + pad)), initial_x=x,
-                 initial_alpha=alpha,
-                 boundary=scenes.box_boundary((0.0, 0.0), (L, 2 * L), spacing),
-                 speed_scale=speed, name="rayleigh_taylor", **kw)
+    sc = Scene(dim=2, densities=(rho_l, rho_h), spacing=spacing, dt=dt, domain=domain,
+               initial_x=x, initial_alpha=alpha, boundary=boundary, speed_scale=speed,
+               name="rayleigh_taylor", **kw)
+    return sc, L, y0
 
 
 def rt_amplitude(x: np.ndarray, x0: np.ndarray, band: np.ndarray, L: float) -> float:
@@ -297,18 +342,18 @@ def rt_amplitude(x: np.ndarray, x0: np.ndarray, band: np.ndarray, L: float) -> f
     return float(2.0 * (dy * np.cos(k * x0[band, 0])).mean())
 
 
-def _rt_run(sc: Scene, L: float, w0: float, t_end: float, stop: float) -> tuple:
+def _rt_run(sc: Scene, L: float, y0: float, w0: float, t_end: float, stop: float) -> tuple:
     """Times and eta_1 of ``sc`` seeded with the mode's velocity of amplitude w0 [m/s]."""
     k = 2 * math.pi / L
     st = sc.initial_state()
     x = st.x.double()
-    dy = x[:, 1] - L
+    dy = x[:, 1] - y0
     e = w0 * torch.exp(-k * dy.abs())
     v = torch.stack([torch.sign(dy) * e * torch.sin(k * x[:, 0]), e * torch.cos(k * x[:, 0])],
                     1).to(st.v.dtype)
     st = st.replace(v=v)
     x0 = x.numpy()
-    band = np.abs(x0[:, 1] - L) < sc.spacing
+    band = np.abs(x0[:, 1] - y0) < sc.spacing
     ts, amps = [0.0], [0.0]
     while ts[-1] < t_end - 0.5 * sc.dt and abs(amps[-1]) < stop:
         st = step(st)
@@ -317,38 +362,69 @@ def _rt_run(sc: Scene, L: float, w0: float, t_end: float, stop: float) -> tuple:
     return np.array(ts), np.array(amps)
 
 
+def _first_run(eta: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Indices of the first continuous run of samples with lo < eta < hi."""
+    idx = np.nonzero((eta > lo) & (eta < hi))[0]
+    if len(idx) == 0:
+        return idx
+    return idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
+
+
 def log_slope_rate(t: np.ndarray, eta: np.ndarray, lo: float, hi: float) -> float:
     """The slope of log eta over the first continuous run of samples with lo < eta < hi
     (NaN with fewer than 3 samples, e.g. when eta never reaches lo)."""
-    idx = np.nonzero((eta > lo) & (eta < hi))[0]
-    if len(idx) < 3:
-        return float("nan")
-    run = idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
+    run = _first_run(eta, lo, hi)
     if len(run) < 3:
         return float("nan")
     return float(np.polyfit(t[run], np.log(eta[run]), 1)[0])
 
 
+def sinh_rate(t: np.ndarray, eta: np.ndarray, lo: float, hi: float) -> float:
+    """The growth rate n [1/s] of the best fit eta = A sinh(n t) (free A; least squares
+    in log eta) over the first continuous run of samples with lo < eta < hi: the shape
+    of the linear mode started from eta = 0 with a velocity, as seeded (a plain log
+    slope over the window reads n coth(n t), up to 12 % high in it). NaN with fewer
+    than 3 samples."""
+    run = _first_run(eta, lo, hi)
+    if len(run) < 3:
+        return float("nan")
+    tt, le = t[run], np.log(eta[run])
+
+    def resid(n: float) -> float:
+        f = le - np.log(np.sinh(n * tt))
+        return float(((f - f.mean()) ** 2).sum())
+
+    grid = np.linspace(0.1, 30.0, 600)
+    n = float(grid[np.argmin([resid(g) for g in grid])])
+    lo_n, hi_n = max(n - 0.05, 1e-3), n + 0.05
+    for _ in range(60):  # golden-section refinement
+        m1, m2 = lo_n + 0.382 * (hi_n - lo_n), lo_n + 0.618 * (hi_n - lo_n)
+        lo_n, hi_n = (lo_n, m2) if resid(m1) < resid(m2) else (m1, hi_n)
+    return 0.5 * (lo_n + hi_n)
+
+
 def rayleigh_taylor(spacing: float = 0.02, nu: float | None = 2e-3, t_end: float = 0.8,
                     atwood: float = 1 / 3, wavelength: float = 0.4, w0: float = 0.05,
-                    fit: tuple[float, float] = (0.01, 0.04)) -> dict:
+                    fit: tuple[float, float] = RT_FIT, layout: str = "periodic",
+                    reference: float = 1.0) -> dict:
     """Seed the linear mode's velocity (w = w0 cos(kx) e^{-k|y - y0|}, divergence free)
-    and run to ``t_end`` or until the mode reaches 0.1 wavelength; the same scene unseeded
-    (the control: the start-up settling of the two layers, which the no-slip walls make
-    non-uniform in x) is subtracted. The growth rate is the slope of log eta_1
-    (:func:`rt_amplitude`, seeded minus control) while it lies in ``fit`` (m)
-    (:func:`log_slope_rate`), against :func:`rt_growth_rate` (``nu`` None: the
-    inviscid rate)."""
-    sc = rt_scene(spacing, nu, atwood, wavelength)
-    L = wavelength
+    in :func:`rt_scene` and run to ``t_end`` or until the mode reaches 0.1 period; the
+    same scene unseeded (the control: any start-up settling) is subtracted. The growth
+    rate is the A sinh(n t) fit of eta_1 (:func:`rt_amplitude`, seeded minus control)
+    while it lies in ``fit`` (m) (:func:`sinh_rate`; ``rate_log``: the plain log slope
+    there), against :func:`rt_growth_rate` for the period L (``nu`` None: the inviscid
+    rate)."""
+    sc, L, y0 = rt_scene(spacing, nu, atwood, wavelength, layout=layout, reference=reference)
     t0 = time.perf_counter()
-    ts, seeded = _rt_run(sc, L, w0, t_end, 0.1 * L)
-    _, control = _rt_run(sc, L, 0.0, ts[-1], math.inf)
+    ts, seeded = _rt_run(sc, L, y0, w0, t_end, 0.1 * L)
+    _, control = _rt_run(sc, L, y0, 0.0, ts[-1], math.inf)
     amps = seeded - control[: len(seeded)]
-    rate = log_slope_rate(ts, amps, *fit)
+    rate = sinh_rate(ts, amps, *fit)
     theory = rt_growth_rate(atwood, L, nu or 0.0)
     return {"spacing": spacing, "nu": nu, "particles": sc.particle_count, "t": ts, "amp": amps,
-            "control": control, "rate": rate, "theory": theory, "rel": rate / theory - 1.0,
+            "control": control, "rate": rate, "rate_log": log_slope_rate(ts, amps, *fit),
+            "theory": theory, "rel": rate / theory - 1.0, "L": L, "layout": layout,
+            "reference": reference if layout == "periodic" else 0.0, "w0": w0,
             "inviscid": rt_growth_rate(atwood, L, 0.0), "wall_s": time.perf_counter() - t0}
 
 
@@ -595,51 +671,66 @@ def run_dam_break(out: Path, n_across: Sequence[int], lines: list) -> list:
 def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list:
     plt = _plt()
     res = []
-    fig, ax = plt.subplots(figsize=(6, 4))
-    runs = ((f"Morris nu={nu:g}", nu), ("Morris nu=0 (inviscid)", 0.0),
-            ("artificial (default)", None))
-    for label, visc in runs:
-        for sp in spacings if visc is not None else spacings[:1]:
-            r = rayleigh_taylor(sp, visc)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    runs = ((f"Morris nu={nu:g}", nu, "periodic"), ("Morris nu=0 (inviscid)", 0.0, "periodic"),
+            ("artificial (default)", None, "periodic"),
+            (f"before: closed square box, Morris nu={nu:g}", nu, "closed"))
+    for label, visc, layout in runs:
+        for sp in spacings:
+            r = rayleigh_taylor(sp, visc, layout=layout)
             r["label"] = label
             res.append(r)
             print(f"RT {label} dx={sp:g}: rate {r['rate']:.3f} theory {r['theory']:.3f} "
                   f"({r['wall_s']:.0f} s)", flush=True)
+            ax = axes[0] if layout == "periodic" and visc is not None else axes[1]
             ax.semilogy(r["t"], np.abs(r["amp"]), label=f"{label} dx={sp:g}")
     t = np.linspace(0, 0.8, 50)
-    th = rt_growth_rate(1 / 3, 0.4, nu)
-    ax.semilogy(t, 0.05 / th * np.sinh(th * t), "k--",
-                label=f"theory nu={nu:g}: (w0/n) sinh({th:.2f} t)")
-    ax.set(xlabel="t [s]", ylabel="|eta_1| [m]", ylim=(1e-4, 0.1))
-    ax.legend(fontsize=6)
+    for ax, visc in zip(axes, (nu, 0.0), strict=True):
+        th = rt_growth_rate(1 / 3, 0.4, visc)
+        ax.semilogy(t, 0.05 / th * np.sinh(th * t), "k--",
+                    label=f"theory nu={visc:g}: (w0/n) sinh({th:.2f} t)")
+        for y in RT_FIT:
+            ax.axhline(y, color="0.6", lw=0.8, ls=":")
+        ax.set(xlabel="t [s]", ylabel="|eta_1| [m]", ylim=(1e-4, 0.1))
+        ax.legend(fontsize=6)
+    axes[0].set_title("periodic, hexagonal, hydrostatic reference (laminar nu)", fontsize=8)
+    axes[1].set_title("inviscid / artificial; before: closed square box", fontsize=8)
     _save(plt, fig, out / "rayleigh_taylor.png")
     lines += [
         "## (c) Rayleigh-Taylor linear growth", "",
-        "Heavy over light, Atwood 1/3 (1000 / 2000 kg/m^3), one wavelength lambda = 0.4 m "
-        "wide, 0.4 m of each fluid, closed box (no-slip walls under the Morris viscosity); "
-        "dfmm with Cm = Dm = 0. Seeded with the linear mode's velocity (0.05 m/s at the "
-        "interface, decaying as e^{-k|y - y0|}); eta_1 is the cos(kx) mode of the vertical "
-        "displacement of the two particle rows at the interface, minus that of the same "
-        "box unseeded (its start-up settling); the growth rate is the slope of log eta_1 "
-        "while 10 mm < eta_1 < 40 mm (0.1 lambda); nan: eta_1 did not grow through that "
-        "window within 0.8 s. Reference: viscous linear "
-        "theory for two semi-infinite fluids of equal kinematic viscosity (Chandrasekhar "
-        "1961, Sec. 94; `torchmix.validate.rt_growth_rate`, solved numerically; walls and "
-        f"finite depth neglected: tanh(k L) = {math.tanh(2 * math.pi):.4f}). Tolerance: "
-        f"{TOL_RT:.0%}.", "",
-        "| viscosity | spacing [m] | N | measured n [1/s] | theory n [1/s] | error | "
-        "inviscid sqrt(Agk) | within 15 % |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Heavy over light, Atwood 1/3 (1000 / 2000 kg/m^3), one wavelength (about 0.4 m) of "
+        "each fluid; dfmm with Cm = Dm = 0. The case (`torchmix.validate.rt_scene`, "
+        "`layout=\"periodic\"`): periodic along x over one wavelength L (whole cells of the "
+        "hexagonal lattice of rest density, so L is 0.386 / 0.408 / 0.397 m at 0.04 / 0.02 / "
+        "0.01 m), walls below and above, and the two layers' hydrostatic pressure moved from "
+        "the pressure solve into a body force (`Scene(hydrostatic_reference=...)`, ramp "
+        "half-width h): under the full hydrostatic pressure the SPH pressure force makes "
+        "the particle lattice an elastic solid (shear modulus about 0.03 p) that holds the "
+        "interface at every spacing (`findings.md`). Seeded with the linear mode's velocity "
+        "(0.05 m/s at the interface, decaying as e^{-k|y - y0|}); eta_1 is the cos(kx) mode "
+        "of the vertical displacement of the two particle rows at the interface, minus that "
+        "of the same box unseeded; the growth rate n is the fit eta_1 = A sinh(n t) (the "
+        "seeded mode's shape) while "
+        f"{RT_FIT[0] * 1e3:.0f} mm < eta_1 < {RT_FIT[1] * 1e3:.0f} mm (k eta_1 < 0.47); "
+        "the plain log slope there is listed beside it. nan: eta_1 did not grow through "
+        "that window. Reference: viscous linear theory for two semi-infinite fluids of "
+        "equal kinematic viscosity (Chandrasekhar 1961, Sec. 94; "
+        "`torchmix.validate.rt_growth_rate`, solved numerically, for the period L; walls "
+        f"and finite depth neglected: tanh(k L) = {math.tanh(2 * math.pi):.4f}). "
+        f"Tolerance: {TOL_RT:.0%}.", "",
+        "| viscosity | spacing [m] | N | measured n [1/s] | log slope [1/s] | theory n "
+        "[1/s] | error | inviscid sqrt(Agk) | within 15 % |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in res:
         lines.append(f"| {r['label']} | {r['spacing']:g} | {r['particles']} | "
-                     f"{r['rate']:.3f} | {r['theory']:.3f} | {r['rel']:+.3f} | "
-                     f"{r['inviscid']:.3f} | {_ok(abs(r['rel']) < TOL_RT)} |")
+                     f"{r['rate']:.3f} | {r['rate_log']:.3f} | {r['theory']:.3f} | "
+                     f"{r['rel']:+.3f} | {r['inviscid']:.3f} | "
+                     f"{_ok(abs(r['rel']) < TOL_RT)} |")
     lines += ["", "For the artificial viscosity the theory column is the inviscid rate "
-              "(it has no physical nu). The theory is for an unbounded periodic layer (or "
-              "free-slip side walls, for which the cos(kx) mode is exact); the box's side "
-              "walls are no-slip under the Morris viscosity and sit where the mode's "
-              "vertical velocity is largest, which damps it beyond the theory.", "",
+              "(it has no physical nu). The last rows are the earlier case (closed box, "
+              "square lattice, no-slip side walls, the full hydrostatic pressure in the "
+              "solve) with the same measure.", "",
               "![Rayleigh-Taylor](rayleigh_taylor.png)", ""]
     return res
 
