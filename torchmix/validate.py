@@ -682,19 +682,20 @@ def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list
             res.append(r)
             print(f"RT {label} dx={sp:g}: rate {r['rate']:.3f} theory {r['theory']:.3f} "
                   f"({r['wall_s']:.0f} s)", flush=True)
-            ax = axes[0] if layout == "periodic" and visc is not None else axes[1]
+            ax = axes[0] if layout == "periodic" else axes[1]
             ax.semilogy(r["t"], np.abs(r["amp"]), label=f"{label} dx={sp:g}")
     t = np.linspace(0, 0.8, 50)
-    for ax, visc in zip(axes, (nu, 0.0), strict=True):
-        th = rt_growth_rate(1 / 3, 0.4, visc)
-        ax.semilogy(t, 0.05 / th * np.sinh(th * t), "k--",
-                    label=f"theory nu={visc:g}: (w0/n) sinh({th:.2f} t)")
+    for ax in axes:
+        for visc, ls in ((nu, "k--"), (0.0, "k:")):
+            th = rt_growth_rate(1 / 3, 0.4, visc)
+            ax.semilogy(t, 0.05 / th * np.sinh(th * t), ls,
+                        label=f"theory nu={visc:g}: (w0/n) sinh({th:.2f} t)")
         for y in RT_FIT:
             ax.axhline(y, color="0.6", lw=0.8, ls=":")
         ax.set(xlabel="t [s]", ylabel="|eta_1| [m]", ylim=(1e-4, 0.1))
         ax.legend(fontsize=6)
-    axes[0].set_title("periodic, hexagonal, hydrostatic reference (laminar nu)", fontsize=8)
-    axes[1].set_title("inviscid / artificial; before: closed square box", fontsize=8)
+    axes[0].set_title("periodic in x, hexagonal lattice, hydrostatic reference", fontsize=8)
+    axes[1].set_title("before: closed square box, full hydrostatic pressure", fontsize=8)
     _save(plt, fig, out / "rayleigh_taylor.png")
     lines += [
         "## (c) Rayleigh-Taylor linear growth", "",
