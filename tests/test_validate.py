@@ -147,3 +147,31 @@ def test_cli_writes_a_report(tmp_path):
     assert text.index("Hydrostatic column") < text.index("earlier Poiseuille run")
     assert (tmp_path / "sections" / "hydrostatic.md").exists()
     assert (tmp_path / "hydrostatic.png").stat().st_size > 1000
+
+
+def test_hydrostatic_reference_balances_a_column():
+    """``Scene(hydrostatic_reference=...)`` with fraction 1 and the column's own
+    density: the body force cancels gravity, so a column at rest on the hexagonal
+    lattice stays at rest (one step: |v| < 1e-5 m/s, float32 round-off, where gravity
+    alone gives g dt, about 0.05 m/s); fraction 0.5 leaves half the weight to the solve
+    (the first step's velocity is that of the same column under half gravity, within
+    1e-6 m/s). Bad parameters are refused."""
+    import numpy as np
+    import torch
+    from torchmix import HydrostaticReference, SceneError, scenes, step
+
+    sc = scenes.hydrostatic_block(spacing=0.04, packing="hexagonal")
+    full = sc.replace(hydrostatic_reference=HydrostaticReference(1, 0.2, (1000.0, 1000.0),
+                                                                 0.08, 1.0))
+    st = step(full.initial_state())
+    assert float(st.v.abs().max()) < 1e-5  # float32 round-off of g - g
+    half = sc.replace(hydrostatic_reference=HydrostaticReference(1, 0.2, (1000.0, 1000.0),
+                                                                 0.08, 0.5))
+    ref = sc.replace(gravity=(0.0, -9.81 / 2))
+    a, b = step(half.initial_state()), step(ref.initial_state())
+    assert torch.allclose(a.v, b.v, atol=1e-6)
+    for bad in (dict(fraction=1.5), dict(width=0.0), dict(densities=(1000.0,))):
+        kw = dict(axis=1, at=0.2, densities=(1000.0, 2000.0), width=0.08, fraction=1.0)
+        kw.update(bad)
+        with np.testing.assert_raises(SceneError):
+            HydrostaticReference(**kw)
