@@ -731,7 +731,9 @@ def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list
     lines += ["", "For the artificial viscosity the theory column is the inviscid rate "
               "(it has no physical nu). The last rows are the earlier case (closed box, "
               "square lattice, no-slip side walls, the full hydrostatic pressure in the "
-              "solve) with the same measure.", "",
+              "solve) with the same measure. Caveat: these pass at the default tol_density = "
+              "1e-3; at 1e-5 the periodic case grows 70 % too slowly (0.02 m, Morris): "
+              "see findings.md.", "",
               "![Rayleigh-Taylor](rayleigh_taylor.png)", ""]
     return res
 
