@@ -119,7 +119,9 @@ def test_rayleigh_taylor_lattice_elasticity():
     body force (``HydrostaticReference``) it keeps moving (no restoring force: eta_1
     at 0.3 s stays above 70 % of w0 t)."""
     import math
+
     import numpy as np
+
     from torchmix.validate import _rt_run, rt_scene
 
     out = {}
@@ -158,6 +160,7 @@ def test_hydrostatic_reference_balances_a_column():
     1e-6 m/s). Bad parameters are refused."""
     import numpy as np
     import torch
+
     from torchmix import HydrostaticReference, SceneError, scenes, step
 
     sc = scenes.hydrostatic_block(spacing=0.04, packing="hexagonal")

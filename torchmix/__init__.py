@@ -57,7 +57,13 @@ with _without_cuda_driver_warning():
 
 from . import scenes  # noqa: E402 - after Warp's initialisation
 from .scene import (  # noqa: E402
-    MIXTURES, SOLVERS, BandForce, Boundary, HydrostaticReference, Scene, SceneError,
+    MIXTURES,
+    SOLVERS,
+    BandForce,
+    Boundary,
+    HydrostaticReference,
+    Scene,
+    SceneError,
 )
 from .solver import SimulationError, Simulator, rollout, step  # noqa: E402
 from .state import State, StateError  # noqa: E402
@@ -65,6 +71,7 @@ from .state import State, StateError  # noqa: E402
 __version__ = "0.1.0"
 
 __all__ = [
-    "BandForce", "Boundary", "HydrostaticReference", "MIXTURES", "SOLVERS", "Scene", "SceneError", "SimulationError",
+    "BandForce", "Boundary", "HydrostaticReference", "MIXTURES", "SOLVERS", "Scene",
+    "SceneError", "SimulationError",
     "Simulator", "State", "StateError", "rollout", "scenes", "step", "__version__",
 ]
