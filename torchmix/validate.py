@@ -732,8 +732,9 @@ def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list
               "(it has no physical nu). The last rows are the earlier case (closed box, "
               "square lattice, no-slip side walls, the full hydrostatic pressure in the "
               "solve) with the same measure. Caveat: these pass at the default tol_density = "
-              "1e-3; at 1e-5 the periodic case grows 70 % too slowly (0.02 m, Morris): "
-              "see findings.md.", "",
+              "1e-3; at 1e-5 the periodic case grows 70 % too slowly in this window (0.02 m, "
+              "Morris: the interface rows stall at about half a row spacing of "
+              "displacement): see findings.md.", "",
               "![Rayleigh-Taylor](rayleigh_taylor.png)", ""]
     return res
 
