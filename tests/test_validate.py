@@ -99,10 +99,10 @@ def test_rayleigh_taylor_viscous_growth_within_15_percent():
     """Spacing 0.04 and 0.02 m, the periodic case with the hydrostatic reference
     (``rt_scene``): with the Morris viscosity nu = 2e-3 the A sinh(n t) growth rate in
     10-30 mm is within 15 % of viscous linear theory (issue 16's tolerance; measured
-    -9.2 % / -8.2 %, at the default tol_density 1e-3; at 1e-5 it is -70 %: the rows stall at half a
-    row spacing, see docs/validation/findings.md). The earlier closed square box with the full hydrostatic pressure
-    in the solve misses it (measured -82 % at 0.02 m: the lattice's elasticity,
-    docs/validation/findings.md)."""
+    -9.2 % / -8.2 %, at the default tol_density 1e-3; at 1e-5 it is -70 %: the rows
+    stall at half a row spacing, see docs/validation/findings.md). The earlier closed
+    square box with the full hydrostatic pressure in the solve misses it (measured
+    -82 % at 0.02 m: the lattice's elasticity, docs/validation/findings.md)."""
     for sp in (0.04, 0.02):
         r = V.rayleigh_taylor(sp, 2e-3)
         assert abs(r["rel"]) < V.TOL_RT, (sp, r["rel"])
