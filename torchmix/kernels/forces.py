@@ -154,11 +154,11 @@ def build(s):
         :class:`torchmix.scene.HydrostaticReference` (``href_axis`` [B] its axis, -1:
         none; ``href`` [B] (at, width, fraction); ``href_rho`` [B] (below, above, 0)),
         rho_ref ramping linearly over [at - width, at + width]; v_out_i = v_i elsewhere
-        (``v_out`` may be ``v``)."""
+        and in rows of no rest density (``v_out`` may be ``v``)."""
         i = wp.tid()
         b = sid[i]
         ax = href_axis[b]
-        if ax >= 0:
+        if ax >= 0 and rho0[i] > s(0.0):  # (rows not emitted yet may carry no phase)
             r = href[b]
             rr = href_rho[b]
             ramp = wp.clamp((x[i][ax] - r[0] + r[1]) / (s(2.0) * r[1]), s(0.0), s(1.0))
@@ -334,7 +334,8 @@ def build(s):
 
     return SimpleNamespace(nonpressure=nonpressure, advect=advect, viscosity=viscosity,
                            nonpressure_velocity=nonpressure_velocity, body_accel=body_accel,
-                           wall_velocity=wall_velocity, hydrostatic_reference=hydrostatic_reference,
+                           wall_velocity=wall_velocity,
+                           hydrostatic_reference=hydrostatic_reference,
                            wrap_axis=wrap_axis)
 
 
