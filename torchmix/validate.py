@@ -363,16 +363,24 @@ def _rt_run(sc: Scene, L: float, y0: float, w0: float, t_end: float, stop: float
 
 
 def _first_run(eta: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Indices of the first continuous run of samples with lo < eta < hi."""
+    """Indices of the first continuous run of samples with lo < eta < hi, empty unless
+    eta leaves it upwards (reaches hi next): a run that only dips into the window (the
+    former case's 0.04 m run peaked at 11.7 mm and read a "rate" off 10-11.7 mm) is no
+    measure of growth through it."""
     idx = np.nonzero((eta > lo) & (eta < hi))[0]
     if len(idx) == 0:
         return idx
-    return idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
+    run = idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
+    after = run[-1] + 1
+    if after >= len(eta) or not eta[after] >= hi:
+        return run[:0]
+    return run
 
 
 def log_slope_rate(t: np.ndarray, eta: np.ndarray, lo: float, hi: float) -> float:
     """The slope of log eta over the first continuous run of samples with lo < eta < hi
-    (NaN with fewer than 3 samples, e.g. when eta never reaches lo)."""
+    (:func:`_first_run`; NaN with fewer than 3 samples, e.g. when eta never crosses the
+    window)."""
     run = _first_run(eta, lo, hi)
     if len(run) < 3:
         return float("nan")
@@ -714,7 +722,8 @@ def run_rt(out: Path, spacings: Sequence[float], nu: float, lines: list) -> list
         "seeded mode's shape) while "
         f"{RT_FIT[0] * 1e3:.0f} mm < eta_1 < {RT_FIT[1] * 1e3:.0f} mm (k eta_1 < 0.47); "
         "the plain log slope there is listed beside it. nan: eta_1 did not grow through "
-        "that window. Reference: viscous linear theory for two semi-infinite fluids of "
+        "that window (entering it is not enough). Reference: viscous linear theory for "
+        "two semi-infinite fluids of "
         "equal kinematic viscosity (Chandrasekhar 1961, Sec. 94; "
         "`torchmix.validate.rt_growth_rate`, solved numerically, for the period L; walls "
         f"and finite depth neglected: tanh(k L) = {math.tanh(2 * math.pi):.4f}). "
