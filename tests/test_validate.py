@@ -101,8 +101,8 @@ def test_rayleigh_taylor_viscous_growth_within_15_percent():
     10-30 mm is within 15 % of viscous linear theory (issue 16's tolerance; measured
     -9.2 % / -8.2 %, at the default tol_density 1e-3; at 1e-5 it is -70 %: the rows
     stall at half a row spacing, see docs/validation/findings.md). The earlier closed
-    square box with the full hydrostatic pressure in the solve misses it (measured
-    -82 % at 0.02 m: the lattice's elasticity, docs/validation/findings.md)."""
+    square box with the full hydrostatic pressure in the solve misses it (0.02 m: eta_1
+    never crosses 10-30 mm, rate nan: the lattice's elasticity, findings.md)."""
     for sp in (0.04, 0.02):
         r = V.rayleigh_taylor(sp, 2e-3)
         assert abs(r["rel"]) < V.TOL_RT, (sp, r["rel"])
