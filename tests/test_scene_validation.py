@@ -125,3 +125,19 @@ def test_already_covered_fields_keep_their_errors(scene):
         scene.replace(densities=(1000.0,))
     with pytest.raises(tm.SceneError, match=r"lo < hi"):
         scene.replace(domain=((0.0, 0.0), (0.0, 1.0)))
+
+
+def test_a_replaced_scene_steps_with_its_own_settings():
+    """A copy (dataclasses.replace or Scene.replace) shares no engine with its source:
+    it runs its own iteration bounds, not those of the engine the source built."""
+    import dataclasses
+
+    import torchmix
+    from torchmix import scenes
+
+    sc = scenes.dam_break(dim=2, spacing=0.05)
+    s = torchmix.step(sc.initial_state())
+    assert s.info["density_iterations"] < 7
+    for copy in (dataclasses.replace(sc, tol_density=1e-12, max_iterations=7),
+                 sc.replace(tol_density=1e-12, max_iterations=7)):
+        assert torchmix.step(copy.initial_state()).info["density_iterations"] == 7

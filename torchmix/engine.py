@@ -35,6 +35,7 @@ that a checkpoint replays exactly the same iterations.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import warnings
@@ -173,6 +174,21 @@ class Frame:
 
     def tensors(self) -> tuple:
         return (self.x, self.v, self.alpha, self.accel, self.kappa)
+
+
+@contextlib.contextmanager
+def _no_gc():
+    """No garbage collection inside a graph capture: a collected engine's CUDA or Warp
+    graph would be destroyed mid-capture (not permitted while a stream captures: the
+    capture fails and the engine falls back to eager launches). Collected before."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def _vec3(values) -> tuple[float, float, float]:
@@ -536,6 +552,7 @@ class Engine:
             with contextlib.ExitStack() as stack:
                 for scope in scopes:
                     stack.enter_context(scope)
+                stack.enter_context(_no_gc())
                 with ops.capturing(), cap:
                     self._capture_stream = side
                     self._capturing = True
@@ -693,7 +710,7 @@ class Engine:
             self._place_bodies(self._t["t_body"])
         cur.wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        with _no_gc(), torch.cuda.graph(graph):
             self._place_bodies(self._t["t_body"])
         # the graph reads the motions' cached constant tensors: keep them alive
         self._body_refs = list(bodies._CONSTS.values())

@@ -408,7 +408,9 @@ class Scene:
     body_force: BandForce | None = None
     negative_pressure: bool = False
     no_slip: str = "particles"
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+    # not an init field: a copy (dataclasses.replace, Scene.replace) gets a new, empty
+    # cache, never its source's engine built for other settings
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _auto_capacity: bool = field(default=True, repr=False)
 
     def __post_init__(self) -> None:
@@ -763,7 +765,7 @@ class Scene:
         An automatic capacity is recomputed unless ``capacity`` is among the changes."""
         if self._auto_capacity and "capacity" not in changes:
             changes["capacity"] = None
-        return dataclasses.replace(self, _cache={}, **changes)
+        return dataclasses.replace(self, **changes)
 
     def initial_state(self, device: Any = "cpu", dtype: Any = None):
         """The scene's initial :class:`torchmix.State` (fluid at rest) on ``device``."""
