@@ -9,7 +9,8 @@
 # the kernels' time per step, old and new), compare (tests/make_engine_reference.py's cases run by
 # the code before the engine and by this code on the GPU: bitwise?), bench
 # (python -m torchmix.bench: 2D 10k, 3D 100k, --paper), batch (scripts/bench_batch.py on
-# mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories), envs
+# mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories, GEN_CODES), host
+# (scripts/host-profile.py: host vs GPU time, cost per iteration), envs
 # (scripts/bench_envs.py, if present). Every timed section runs the old code and this code
 # back to back on the same GPU.
 # Environment: OUT (default out/gpu-engine), OLD (a tree of the code before the engine,
@@ -80,8 +81,19 @@ sec_profile() {  # where the GPU time of a step goes (PROFILE_CODES, default "ol
   done
 }
 
+sec_host() {  # host vs GPU time per step and the cost of one pressure iteration (new code)
+  local mode
+  for mode in ${HOST_MODES:-auto step}; do
+    step 90 in_code new env TORCHMIX_GRAPHS=$mode $PY scripts/host-profile.py --device "$DEVICE" \
+      --n 10000 --top 15 --sweep 2 5 10 20
+  done
+  step 120 in_code new $PY scripts/host-profile.py --device "$DEVICE" --paper dfsph --warmup 5 \
+    --steps 20 --top 15 --sweep 2 5 10
+}
+
 sec_compare() {
-  local ref=${OLDREF:-$OUT/old-cuda.pt}  # OLDREF: a reference made earlier on this GPU kind
+  # (the reference in /tmp: at most 8 files come back from $OUT)
+  local ref=${OLDREF:-/tmp/old-cuda.pt}  # OLDREF: a reference made earlier on this GPU kind
   [ -f "$ref" ] || step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$ref" cuda
   step 90 in_code new $PY scripts/compare-engine.py "$ref" cuda
   step 90 in_code new env TORCHMIX_GRAPHS=step $PY scripts/compare-engine.py "$ref" cuda
@@ -117,7 +129,7 @@ sec_batch() {
 
 sec_gen() {
   local code
-  for code in old new; do
+  for code in ${GEN_CODES:-old new}; do
     echo "## $code"
     rm -rf "/tmp/gen-$code"
     step 240 in_code $code $PY -m datagen mix2d --out "/tmp/gen-$code" --device "$DEVICE" --no-previews \

@@ -236,6 +236,13 @@ class _Step:
         self.err: torch.Tensor | None = None  # the error sums of the latest test
         self.live = engine._t["live"].clone() if grad else engine._t["live"]
 
+    def recompute(self) -> _Step:
+        """The context of a checkpoint's recomputation of this step's solve: recording,
+        every iteration kept, the same iteration counts, the same live rows."""
+        inner = _Step(self.e, True, "unrolled", self.iterations)
+        inner.live = self.live
+        return inner
+
     def op(self, kernel, inputs: list, outputs: list) -> tuple:
         return ops.launch(kernel, self.e.N, inputs, outputs, stream=self.e._wp_stream(),
                           device=self.e.wp_device)

@@ -11,26 +11,9 @@ A model is a class taking the :class:`torchmix.engine.Engine` it serves, with:
 
 One engine runs one model for all its scenes (scenes with one phase, or with
 ``mixture="none"``, have their flags 0). A new model is one module with
-``@register("name")`` imported below.
+``@register("name")`` imported below
+(the base class and the registry: :mod:`.base`).
 """
 
-from __future__ import annotations
-
-from ..registry import Registry
-
-_REGISTRY = Registry("mixture")
-register, get, names = _REGISTRY.register, _REGISTRY.get, _REGISTRY.names
-
-
-class MixtureModel:
-    name = ""
-
-    def __init__(self, engine) -> None:
-        self.e = engine
-
-    def flags(self, scene) -> tuple[int, int]:
-        on = int(scene.phase_count > 1 and scene.mixture == self.name)
-        return on, on
-
-
-from . import dfmm, none, ren2014  # noqa: E402,F401  (registration)
+from . import dfmm, none, ren2014  # noqa: F401  (registration)
+from .base import MixtureModel, get, names, register  # noqa: F401

@@ -4,7 +4,7 @@ negative-fraction guard (kernels in :mod:`torchmix.kernels.mixture`)."""
 
 from __future__ import annotations
 
-from . import MixtureModel, register
+from .base import MixtureModel, register
 
 
 @register("dfmm")

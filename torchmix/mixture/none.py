@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from . import MixtureModel, register
+from .base import MixtureModel, register
 
 
 @register("none")

@@ -5,7 +5,7 @@ conserved, on purpose: the paper's comparison). Kernels ``ren_*`` and
 
 from __future__ import annotations
 
-from . import MixtureModel, register
+from .base import MixtureModel, register
 
 
 @register("ren2014")

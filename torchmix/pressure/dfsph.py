@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from . import PressureSolver, register
+from .base import PressureSolver, register
 
 WARM_START_SCALE = 0.5
 """Fraction of the previous step's stiffness a warm-started density solve starts from,
@@ -43,13 +43,10 @@ class DFSPH(PressureSolver):
         ``pressure_gradient="recompute"`` runs it under a checkpoint."""
         if not (c.grad and c.pressure_gradient == "recompute"):
             return self._jacobi(c, g, v, out_name, divergence, warm)
-        from ..engine import _Step
-
         names = ("x", "rho_hat", "factor", "rho0", "gamma", "xb", "vb", "wall")
 
         def solve(v_in, warm_in, *tensors):
-            inner = _Step(self.e, True, "unrolled", c.iterations)
-            inner.live = c.live
+            inner = c.recompute()
             g2 = {**g, **dict(zip(names, tensors, strict=True))}
             return self._jacobi(inner, g2, v_in, out_name, divergence, warm_in)
 

@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 from ..kernels import iisph as k_iisph
-from . import PressureSolver, register
+from .base import PressureSolver, register
 
 
 @register("iisph")

@@ -7,7 +7,7 @@ import torch
 
 from ..kernels import wcsph as k_wcsph
 from ..scene import WCSPH_CFL_MAX
-from . import PressureSolver, register
+from .base import PressureSolver, register
 
 
 def stiffest_wcsph(scene):
