@@ -10,7 +10,8 @@
 # the code before the engine and by this code on the GPU: bitwise?), bench
 # (python -m torchmix.bench: 2D 10k, 3D 100k, --paper), batch (scripts/bench_batch.py on
 # mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories, GEN_CODES), host
-# (scripts/host-profile.py: host vs GPU time, cost per iteration), envs
+# (scripts/host-profile.py: host vs GPU time, cost per iteration), lb (LagrangeBench's seven
+# recipes, one short trajectory each), envs
 # (scripts/bench_envs.py, if present). Every timed section runs the old code and this code
 # back to back on the same GPU.
 # Environment: OUT (default out/gpu-engine), OLD (a tree of the code before the engine,
@@ -56,7 +57,8 @@ sec_tests() {
     step 150 env TORCHMIX_GRAPHS=$mode TORCHMIX_TEST_DEVICE=cuda $PY -m pytest -q \
       -p no:cacheprovider -m "not cuda" -rf \
       tests/test_engine.py tests/test_solver.py tests/test_batch.py tests/test_warm_start.py \
-      tests/test_emitters.py tests/test_bodies.py tests/test_pressure_solvers.py
+      tests/test_emitters.py tests/test_bodies.py tests/test_pressure_solvers.py \
+      $(ls tests/test_coupling.py tests/test_implicit_viscosity.py 2>/dev/null)
   done
 }
 
@@ -136,6 +138,16 @@ sec_gen() {
       --set splits.train=${GEN_N:-96} --set splits.valid=4 --set splits.test=4
     du -sh "/tmp/gen-$code" 2>/dev/null | tail -1
     rm -rf "/tmp/gen-$code"
+  done
+}
+
+sec_lb() {  # LagrangeBench's seven recipes: one short trajectory each (frames 11, no warm-up)
+  local r
+  for r in tgv2d rpf2d ldc2d dam2d tgv3d rpf3d ldc3d; do
+    rm -rf "/tmp/lb-$r"
+    step 60 in_code new $PY -m datagen "$r" --out "/tmp/lb-$r" --device "$DEVICE" --no-previews \
+      --set splits.train=1 --set splits.valid=0 --set splits.test=0 --set simulation.frames=11 \
+      --set simulation.warmup_steps=0
   done
 }
 
