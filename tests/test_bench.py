@@ -16,3 +16,19 @@ def test_bench_tables_and_grad_overhead(capsys):
                       "forward + backward, unrolled", "forward + backward, recompute",
                       "forward + backward, checkpointed"], labels
     assert all(float(ln.split("|")[3]) > 0 for ln in rows)
+
+
+def test_bench_memory_by_buffer(capsys):
+    """--memory: the engine's buffers per fluid particle; the rows add up to the total,
+    and the neighbour lists (N x max_neighbors int32) are where the bytes are."""
+    import re
+
+    assert bench.main(["--device", "cpu", "--memory", "--dims", "2", "--sizes", "400"]) == 0
+    out = capsys.readouterr().out
+    total = float(re.search(r": (\d+) bytes of engine buffers per fluid particle", out)[1])
+    rows = [line.split("|") for line in out.splitlines() if line.startswith("| ")
+            and not line.startswith("| buffer")]
+    per = {r[1].strip(): float(r[4]) for r in rows}
+    assert abs(sum(per.values()) - total) <= len(per)  # (each row rounded)
+    scene = bench.dam_break_for(2, 400)
+    assert per["nbr"] == scene.max_neighbors * 4

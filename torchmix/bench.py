@@ -110,6 +110,28 @@ def measure(scene, device: torch.device, warmup: int, steps: int) -> dict:
     }
 
 
+def memory(scene, device: torch.device, top: int = 12) -> list[str]:
+    """The engine's persistent buffers of ``scene`` in bytes per fluid particle, largest
+    first (``top`` of them, then the rest together), as markdown rows."""
+    from .solver import _solver_for
+
+    s = step(scene.initial_state(device=device))
+    eng = _solver_for(scene, device, s.dtype)
+    n = scene.particle_count
+    items = sorted(eng.memory().items(), key=lambda kv: -kv[1])
+    total = sum(b for _, b in items)
+    rows = [f"{scene.dim}D, {n:,} fluid + {scene.boundary.count:,} wall particles on "
+            f"{device_name(device)}: {total / n:.0f} bytes of engine buffers per fluid particle",
+            "| buffer | shape | dtype | bytes/particle | share |", "|---|---|---|---|---|"]
+    for name, b in items[:top]:
+        t = eng._t[name]
+        rows.append(f"| {name} | {list(t.shape)} | {str(t.dtype).removeprefix('torch.')} "
+                    f"| {b / n:.0f} | {100 * b / total:.1f}% |")
+    rest = sum(b for _, b in items[top:])
+    rows.append(f"| {len(items) - top} others | | | {rest / n:.0f} | {100 * rest / total:.1f}% |")
+    return rows
+
+
 HEADER = (
     "| dim | N fluid | N wall | dt ms | ms/step | particle-steps/s | s per 30 Hz frame "
     "| it dens | it div | max dens err | phase vol drift | torch bytes/particle |"
@@ -295,6 +317,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="fluid particle counts for --grad (default: CPU 500 2k, CUDA 10k 100k)")
     p.add_argument("--grad-steps", type=int, default=10,
                    help="rollout length for the --grad backward figures (default: 10)")
+    p.add_argument("--memory", action="store_true",
+                   help="only the engine's buffers in bytes per fluid particle, by buffer, "
+                   "for each of --dims at the first of --sizes")
     a = p.parse_args(argv)
     device = torch.device(a.device)
     sizes = a.sizes or ([1000, 5000, 20000] if device.type == "cpu"
@@ -306,6 +331,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torchmix bench on {device_name(device)}; {code_version()}; torch "
           f"{torch.__version__}, warp {wp.__version__}; TORCHMIX_GRAPHS={_GRAPHS_ENV}"
           + ("; DFSPH warm start on" if a.warm_start else ""))
+    if a.memory:
+        for dim in a.dims:
+            print("\n".join(memory(dam_break_for(dim, sizes[0]), device)))
+        return 0
     print(HEADER)
     print("|---" * 12 + "|")
     for dim in a.dims:

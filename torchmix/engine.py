@@ -1027,6 +1027,19 @@ class Engine:
                 bcount.zero_()
         return nbr, count, bnbr, bcount
 
+    def memory(self) -> dict[str, int]:
+        """Bytes of each persistent buffer and table of the engine (torch tensors; each
+        storage counted once, under its first name). Warp's hash grids are not in it."""
+        seen: set[int] = set()
+        out: dict[str, int] = {}
+        for name, t in self._t.items():
+            ptr = t.untyped_storage().data_ptr()
+            if ptr in seen:
+                continue
+            seen.add(ptr)
+            out[name] = t.untyped_storage().nbytes()
+        return out
+
     def guard_count(self) -> int:
         """Pairs whose separation flux was switched off in the last step (diagnostic)."""
         return int(self._t["guard"].item())
