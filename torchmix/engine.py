@@ -35,6 +35,7 @@ that a checkpoint replays exactly the same iterations.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import warnings
@@ -175,6 +176,21 @@ class Frame:
         return (self.x, self.v, self.alpha, self.accel, self.kappa)
 
 
+@contextlib.contextmanager
+def _no_gc():
+    """No garbage collection inside a graph capture: a collected engine's CUDA or Warp
+    graph would be destroyed mid-capture (not permitted while a stream captures: the
+    capture fails and the engine falls back to eager launches). Collected before."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def _vec3(values) -> tuple[float, float, float]:
     v = tuple(float(c) for c in values) + (0.0,) * (3 - len(values))
     return v[:3]
@@ -219,6 +235,13 @@ class _Step:
         self.iterations = {} if iterations is None else iterations
         self.err: torch.Tensor | None = None  # the error sums of the latest test
         self.live = engine._t["live"].clone() if grad else engine._t["live"]
+
+    def recompute(self) -> _Step:
+        """The context of a checkpoint's recomputation of this step's solve: recording,
+        every iteration kept, the same iteration counts, the same live rows."""
+        inner = _Step(self.e, True, "unrolled", self.iterations)
+        inner.live = self.live
+        return inner
 
     def op(self, kernel, inputs: list, outputs: list) -> tuple:
         return ops.launch(kernel, self.e.N, inputs, outputs, stream=self.e._wp_stream(),
@@ -543,6 +566,7 @@ class Engine:
             with contextlib.ExitStack() as stack:
                 for scope in scopes:
                     stack.enter_context(scope)
+                stack.enter_context(_no_gc())
                 with ops.capturing(), cap:
                     self._capture_stream = side
                     self._capturing = True
@@ -700,7 +724,7 @@ class Engine:
             self._place_bodies(self._t["t_body"])
         cur.wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        with _no_gc(), torch.cuda.graph(graph):
             self._place_bodies(self._t["t_body"])
         # the graph reads the motions' cached constant tensors: keep them alive
         self._body_refs = list(bodies._CONSTS.values())
@@ -1013,6 +1037,19 @@ class Engine:
             else:
                 bcount.zero_()
         return nbr, count, bnbr, bcount
+
+    def memory(self) -> dict[str, int]:
+        """Bytes of each persistent buffer and table of the engine (torch tensors; each
+        storage counted once, under its first name). Warp's hash grids are not in it."""
+        seen: set[int] = set()
+        out: dict[str, int] = {}
+        for name, t in self._t.items():
+            ptr = t.untyped_storage().data_ptr()
+            if ptr in seen:
+                continue
+            seen.add(ptr)
+            out[name] = t.untyped_storage().nbytes()
+        return out
 
     def guard_count(self) -> int:
         """Pairs whose separation flux was switched off in the last step (diagnostic)."""
