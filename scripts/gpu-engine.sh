@@ -83,14 +83,17 @@ sec_profile() {  # where the GPU time of a step goes (PROFILE_CODES, default "ol
   done
 }
 
-sec_host() {  # host vs GPU time per step and the cost of one pressure iteration (new code)
-  local mode
-  for mode in ${HOST_MODES:-auto step}; do
-    step 90 in_code new env TORCHMIX_GRAPHS=$mode $PY scripts/host-profile.py --device "$DEVICE" \
-      --n 10000 --top 15 --sweep 2 5 10 20
+sec_host() {  # host vs GPU time per step, the cost of one pressure iteration, tuning knobs
+  local hp="$PY scripts/host-profile.py --device $DEVICE"
+  step 60 in_code new $hp --n 10000 --top 12 --sweep 2 5 10 20
+  step 40 in_code new env TORCHMIX_GRAPHS=step $hp --n 10000 --top 0 --sweep 2 10
+  local bd
+  for bd in 64 128; do
+    step 30 in_code new env TORCHMIX_BLOCK_DIM=$bd $hp --n 10000 --top 0
   done
-  step 120 in_code new $PY scripts/host-profile.py --device "$DEVICE" --paper dfsph --warmup 5 \
-    --steps 20 --top 15 --sweep 2 5 10
+  step 30 in_code new env TORCHMIX_ERR_THREADS=256 $hp --n 10000 --top 0
+  step 60 in_code new $hp --paper dfsph --warmup 5 --steps 20 --top 0 --sweep 2 5 10
+  step 40 in_code new env TORCHMIX_BLOCK_DIM=128 $hp --paper dfsph --warmup 5 --steps 20 --top 0
 }
 
 sec_compare() {

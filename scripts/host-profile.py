@@ -41,7 +41,7 @@ def main() -> None:
     p.add_argument("--paper", choices=["dfsph", "iisph"], help="the paper's 203k dam break")
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--top", type=int, default=30)
+    p.add_argument("--top", type=int, default=30, help="functions of the profile (0: none)")
     p.add_argument("--sweep", type=int, nargs="*", default=[],
                    help="also time steps whose density solve runs exactly K iterations, "
                    "for each K given: the fitted slope is one iteration's cost")
@@ -90,13 +90,17 @@ def main() -> None:
             gpu += e0.elapsed_time(e1)
     eng.Engine._check = check
     name = torch.cuda.get_device_name(dev) if cuda else "CPU"
-    print(f"{sc.name}: {s.x.shape[0]:,} particles, {dev} ({name}), "
-          f"TORCHMIX_GRAPHS={eng.os.environ.get('TORCHMIX_GRAPHS', 'auto')}")
+    knobs = " ".join(f"{k}={eng.os.environ[k]}" for k in
+                     ("TORCHMIX_GRAPHS", "TORCHMIX_BLOCK_DIM", "TORCHMIX_ERR_THREADS")
+                     if k in eng.os.environ)
+    print(f"{sc.name}: {s.x.shape[0]:,} particles, {dev} ({name}) {knobs}")
     print(f"wall {wall:.3f} ms/step | GPU span {gpu / a.steps:.3f} ms/step | host before the "
           f"read {spans['host'] / a.steps * 1e3:.3f} ms/step | wait in the read "
           f"{spans['wait'] / a.steps * 1e3:.3f} ms/step")
     if a.sweep:
         sweep(sc, dev, a)
+    if a.top <= 0:
+        return
     prof = cProfile.Profile()
     prof.enable()
     for _ in range(a.steps):

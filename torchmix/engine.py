@@ -71,6 +71,9 @@ __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GR
 _GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
 USE_GRAPHS: bool = _GRAPHS_ENV != "0"
 STEP_GRAPHS: bool = _GRAPHS_ENV == "step"
+# CUDA threads per block of the per-particle launches (TORCHMIX_BLOCK_DIM; Warp's 256 by
+# default): a tuning knob for benchmarks, the floats do not depend on it
+BLOCK_DIM: int = int(os.environ.get("TORCHMIX_BLOCK_DIM", "256"))
 
 BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
 """Scene fields every scene of one engine shares (the step's structure and kernels'
@@ -245,7 +248,7 @@ class _Step:
 
     def op(self, kernel, inputs: list, outputs: list) -> tuple:
         return ops.launch(kernel, self.e.N, inputs, outputs, stream=self.e._wp_stream(),
-                          device=self.e.wp_device)
+                          device=self.e.wp_device, block_dim=BLOCK_DIM)
 
     def new(self, name: str) -> torch.Tensor:
         buf = self.e._t[name]

@@ -211,7 +211,8 @@ def _device_of(values) -> torch.device:
 
 
 def launch(kernel, dim: int, inputs: Sequence, outputs: Sequence,
-           stream=None, device=None, tile: int | None = None) -> tuple:
+           stream=None, device=None, tile: int | None = None,
+           block_dim: int | None = None) -> tuple:
     """Launch ``kernel`` over ``dim`` threads; returns the outputs as tensors.
 
     ``inputs + outputs`` are the kernel's parameters in order. Outputs are written in
@@ -221,6 +222,7 @@ def launch(kernel, dim: int, inputs: Sequence, outputs: Sequence,
     Warp stream to use on CUDA (default: PyTorch's current stream); ``device`` the
     Warp device on CPU (default: that of the first tensor argument). ``tile``: a tiled
     launch (``wp.launch_tiled``) of ``dim`` blocks of ``tile`` threads (no gradient).
+    ``block_dim``: CUDA threads per block of a plain launch (default: Warp's).
     """
     spec = _spec(kernel)
     values = list(inputs) + list(outputs)
@@ -238,6 +240,7 @@ def launch(kernel, dim: int, inputs: Sequence, outputs: Sequence,
         if record:
             raise TypeError(f"{kernel.key}: a tiled launch is not differentiable")
         dim = (*((dim,) if isinstance(dim, int) else dim), tile)
+        block_dim = tile
     if not record:
         if stream is None and device is None:
             tdev = _device_of(values)
@@ -245,8 +248,7 @@ def launch(kernel, dim: int, inputs: Sequence, outputs: Sequence,
                 stream = warp_stream(tdev)
             else:
                 device = _cpu_device()
-        _fast_launch(kernel, dim, spec, values, device, stream,
-                     tile)
+        _fast_launch(kernel, dim, spec, values, device, stream, block_dim)
         return tuple(outputs)
     tensor_pos = [k for k in range(n_in) if isinstance(values[k], torch.Tensor)]
     out_pos = [k for k in range(n_in, len(values)) if isinstance(values[k], torch.Tensor)]

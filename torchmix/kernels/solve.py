@@ -6,6 +6,7 @@ stiffness as they are. The rule runs on the device, so a whole solve is a device
 loop (``wp.capture_while`` on ``cond``) with no host round trip per iteration.
 """
 
+import os
 from types import SimpleNamespace
 
 import warp as wp
@@ -94,8 +95,9 @@ ERR_TILE = 2048
 """Rows per block of the CUDA error sums (the row stride is a multiple of it)."""
 ERR_FOLD = 256
 """Block sums per tile of their fold (the block count's stride is a multiple of it)."""
-ERR_THREADS = 64
-"""Threads per block of the tiled error sums."""
+ERR_THREADS = int(os.environ.get("TORCHMIX_ERR_THREADS", "64"))
+"""Threads per block of the tiled error sums (TORCHMIX_ERR_THREADS: a tuning knob; the
+sums' floats depend on it, the same alone and in a batch for any value)."""
 
 
 @wp.kernel
