@@ -519,6 +519,11 @@ def _physics_attrs(sample: Sample, sim: dict) -> dict[str, Any]:
                                       "axis": f.axis, "at": f.at})
     if sc.negative_pressure:
         a["negative_pressure"] = True
+    if sc.hydrostatic_reference is not None:
+        r = sc.hydrostatic_reference
+        a["hydrostatic_reference"] = json.dumps({
+            "axis": r.axis, "at": r.at, "densities": list(r.densities), "width": r.width,
+            "fraction": r.fraction})
     if sim.get("warmup_steps"):
         a["warmup_steps"] = int(sim["warmup_steps"])
     if sample.physics is not None:

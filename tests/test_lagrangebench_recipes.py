@@ -99,3 +99,22 @@ def test_recipe_generates_and_exports(name, tmp_path):
                   if isinstance(n, ast.Assign)}
         assert consts["BAND_AXIS"] == 1 and consts["BAND_AT"] == pytest.approx(1.0)
         assert consts["BAND"][0] == pytest.approx(1.0 / tlb.STANDARD_GRAVITY)
+
+
+def test_physics_attrs_name_the_hydrostatic_reference():
+    """A trajectory whose scene moves a reference's hydrostatic pressure into a body
+    force says so in its physics attributes (its dynamics depend on it)."""
+    from types import SimpleNamespace
+
+    from datagen.generator import _physics_attrs
+    from torchmix import scenes
+    from torchmix.scene import HydrostaticReference
+
+    sc = scenes.hydrostatic_block(dim=2, spacing=0.05)
+    assert "hydrostatic_reference" not in _physics_attrs(SimpleNamespace(scene=sc, physics=None),
+                                                         {})
+    ref = HydrostaticReference(1, 0.2, (1000.0, 1200.0), 0.05, 0.5)
+    a = _physics_attrs(SimpleNamespace(scene=sc.replace(hydrostatic_reference=ref),
+                                       physics=None), {})
+    assert json.loads(a["hydrostatic_reference"]) == {
+        "axis": 1, "at": 0.2, "densities": [1000.0, 1200.0], "width": 0.05, "fraction": 0.5}
