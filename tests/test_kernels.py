@@ -23,6 +23,7 @@ import reference as ref
 import torch
 import warp as wp
 
+from torchmix.grid import CellGrid
 from torchmix.kernels import density as k_density
 from torchmix.kernels import dfsph as k_dfsph
 from torchmix.kernels import forces as k_forces
@@ -358,15 +359,16 @@ def test_spline(dim, dtype):
 
 # -- neighbors ------------------------------------------------------------------------
 def _hash_grid(points, dim, groups=None):
-    """The grouped hash grid of ``points`` (group = scene id; all 0 by default)."""
+    """The grouped cell grid of ``points`` (group = scene id; all 0 by default)."""
     k = k_nbr.F64
     pf = torch.full((points.shape[0], 3), float("nan"), dtype=torch.float32)
     launch(k.to_vec3f, points.shape[0], [wvec(points), wvec(pf)])
     assert torch.equal(pf, points.float()), "to_vec3f"
-    grid = wp.HashGrid(*((32, 32, 32) if dim == 3 else (64, 64, 1)), device=DEV)
     if groups is None:
         groups = torch.zeros(points.shape[0], dtype=torch.int32)
-    grid.build(wvec(pf), float(H), groups=warr(groups))
+    grid = CellGrid((32, 32, 32) if dim == 3 else (64, 64, 1), points.shape[0],
+                    int(groups.max()) + 1, torch.device("cpu"))
+    grid.build(pf, float(H), groups, device=DEV)
     return grid, pf
 
 
@@ -376,7 +378,8 @@ def _run_neighbor_list(grid, xq, xp, exclude_self, slot, capacity, health, sid=N
     nbr = torch.full((n, capacity), BAD_INT, dtype=torch.int32)
     count = torch.full((n,), BAD_INT, dtype=torch.int32)
     launch(k_nbr.F64.neighbor_list, n, [
-        grid.id, wvec(xq), wvec(xp), SID(n) if sid is None else I32(sid),
+        *[warr(a) if isinstance(a, torch.Tensor) else a for a in grid.args()],
+        wvec(xq), wvec(xp), SID(n) if sid is None else I32(sid),
         ONES(n) if live is None else I32(live), G1((0, 0, 0), F64), PER(sid), H,
         exclude_self, slot, warr(nbr),
         warr(count), warr(health),

@@ -50,13 +50,21 @@ import warp as wp
 from . import mixture as mixture_models
 from . import ops
 from . import pressure as pressure_solvers
+from .grid import CellGrid
 from .kernels import density as k_density
 from .kernels import dfsph as k_dfsph
 from .kernels import forces as k_forces
 from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import solve as k_solve
-from .scene import VISCOSITY_MODELS, WALL_PRESSURES, Scene, check_memory, cubic_spline_sigma
+from .scene import (
+    GRID_MAX_CELLS,
+    VISCOSITY_MODELS,
+    WALL_PRESSURES,
+    Scene,
+    check_memory,
+    cubic_spline_sigma,
+)
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
            "STEP_GRAPHS",
@@ -451,12 +459,15 @@ class Engine:
         self._body_capture_ok = True
         self._steps = 0
         dims = grid_dims(scenes, self.h, N + Nb)
-        self.grid = wp.HashGrid(*dims, device=self.wp_device)
+        # the fluid grid's groups: the scenes and the rows not yet emitted (group B)
+        self.grid = CellGrid(dims, N, B + 1, device)
+        self._grouped = True
         self.bgrid = None
         if Nb:
-            self.bgrid = wp.HashGrid(*dims, device=self.wp_device)
+            self.bgrid = CellGrid(dims, Nb, B, device)
             with self._stream_scope():
-                self.bgrid.build(self._w["xbf"], float(self.h), groups=self._w["bsid"])
+                self.bgrid.build(self._t["xbf"], float(self.h), self._t["bsid"] if B > 1
+                                 else None, stream=self._wp_stream(), device=self.wp_device)
 
     # -- buffers and tables ----------------------------------------------------------
     def buffer(self, name: str, *shape: int, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -841,12 +852,14 @@ class Engine:
                 if grad:  # saved by this step's ops; the next step must not overwrite them
                     xb, vb = xb.clone(), vb.clone()
             inputs = (x, v, accel, alpha, xb, vb, warm)
-            self._build_grids(c, x)
+            # the fluid grid is grouped by scene where it matters (B > 1 or rows not yet
+            # emitted): a batch of one with all its rows sorts on the cells alone
+            self._grouped = self.B > 1 or self._rows != self.counts
             if (grad or self.device.type != "cuda" or not STEP_GRAPHS
                     or tabs is not self._tables0):
                 out = self._core(c, tabs, *inputs)
             else:  # the whole step's launches as one CUDA graph (its solves device loops)
-                key = ("step", warm is not None)
+                key = ("step", warm is not None, self._grouped)
                 self._graphed(key, lambda: self._step_out.__setitem__(
                     key, self._core(c, tabs, *inputs)))
                 out = self._step_out[key]
@@ -887,8 +900,8 @@ class Engine:
         t, h, sigma, V0, dt = self._t, self.h, self.sigma, self.V0, self.dt
         self._w["health"].zero_()
         self._w["guard"].zero_()
-        # 1. neighbours (the grids are built before: _build_grids; indices carry no
-        # gradient)
+        # 1. the grids, then the neighbours (indices: no gradient)
+        self._build_grids(c, x)
         nbr, count, bnbr, bcount = self._neighbors(c, x, xb)
         geo = [x, nbr, count, xb, bnbr, bcount, t["vol_b"]]
         # 2. mixture properties, density, the walls' term, DFSPH factor
@@ -960,7 +973,7 @@ class Engine:
             fnbr, fcount = torch.empty_like(fnbr), torch.zeros_like(fcount)
         with torch.no_grad():
             ops.launch(self.kn.neighbor_list, self.Nb, [
-                self.grid.id, xb, x, t["bsid"], t["blive"], t["lo"], t["period"], h, 0,
+                *self.grid.args(), xb, x, t["bsid"], t["blive"], t["lo"], t["period"], h, 0,
                 k_nbr.HEALTH_FLUID_OVERFLOW,
             ], [fnbr, fcount, t["health"]], stream=self._wp_stream(), device=self.wp_device)
         out = torch.zeros_like(t["vbv"]) if c.grad else t["vbv"]
@@ -1005,19 +1018,18 @@ class Engine:
                 "converged": converged}
 
     def _build_grids(self, c: _Step, x: torch.Tensor) -> None:
-        """The hash grids of the step's positions ``x`` (and of the moving bodies' at
-        time t): always launched from the host, never inside a captured graph, since
-        Warp's grid build copies its descriptor from one static host variable per point
-        type, so that a replayed build would copy whichever grid was built last (two
-        grids or two engines then share one: the failures of the first step graphs).
-        Grouped by scene where it matters (B > 1 or rows not yet emitted)."""
-        t, w, h = self._t, self._w, float(self.h)
+        """The cell grids of the step's positions ``x`` (and of the moving bodies' at
+        time t): launches only (:mod:`torchmix.grid`), so a CUDA graph of the step holds
+        them. The fluid grid is grouped by scene where ``_grouped`` (set by the step)."""
+        t, h = self._t, float(self.h)
+        st, dev = self._wp_stream(), self.wp_device
         with torch.no_grad():
             if self.body_scenes:
-                self.bgrid.build(w["xbf"], h, groups=w["bsid"] if self.B > 1 else None)
+                self.bgrid.build(t["xbf"], h, t["bsid"] if self.B > 1 else None,
+                                 stream=st, device=dev)
             c.op(self.kn.to_vec3f, [x], [t["xf"]])
-            grouped = self.B > 1 or self._rows != self.counts
-            self.grid.build(w["xf"], h, groups=w["gid"] if grouped else None)
+            self.grid.build(t["xf"], h, t["gid"] if self._grouped else None, stream=st,
+                            device=dev, groups=self.B + 1 if self._grouped else 1)
 
     def _neighbors(self, c: _Step, x: torch.Tensor, xb: torch.Tensor) -> tuple:
         """Fluid and boundary neighbour lists of ``x`` (no gradient: indices)."""
@@ -1029,12 +1041,12 @@ class Engine:
             nbr, count, bnbr, bcount = t["nbr"], t["count"], t["bnbr"], t["bcount"]
         with torch.no_grad():
             c.op(self.kn.neighbor_list, [
-                self.grid.id, x, x, t["sid"], c.live, t["lo"], t["period"], h, 1,
+                *self.grid.args(), x, x, t["sid"], c.live, t["lo"], t["period"], h, 1,
                 k_nbr.HEALTH_FLUID_OVERFLOW,
             ], [nbr, count, t["health"]])
             if self.bgrid is not None:
                 c.op(self.kn.neighbor_list, [
-                    self.bgrid.id, x, xb, t["sid"], c.live, t["lo"], t["period"], h, 0,
+                    *self.bgrid.args(), x, xb, t["sid"], c.live, t["lo"], t["period"], h, 0,
                     k_nbr.HEALTH_BOUNDARY_OVERFLOW,
                 ], [bnbr, bcount, t["health"]])
             else:
@@ -1102,7 +1114,7 @@ def grid_dims(scenes: Sequence[Scene], h: float, n: int) -> tuple[int, int, int]
         ext = np.maximum(ext, np.asarray(hi) - np.asarray(lo))
     D = scenes[0].dim
     cells = [int(math.ceil(e / h)) + 1 for e in ext[:D]] + [1] * (3 - D)
-    cap = min(1 << 24, max(4 * n, 1 << 16))
+    cap = min(GRID_MAX_CELLS, max(4 * n, 1 << 16))
     total = math.prod(cells)
     if total > cap:
         shrink = (total / cap) ** (1.0 / D)

@@ -845,8 +845,8 @@ class Scene:
 
 # -- memory ------------------------------------------------------------------------------
 
-HASH_GRID_DIMS = {2: (256, 256, 1), 3: (128, 128, 128)}
-"""Cells of the solvers' Warp hash grids (the solvers build them with these sizes)."""
+GRID_MAX_CELLS = 1 << 24
+"""At most this many buckets in an engine's cell grid (torchmix.engine.grid_dims)."""
 
 
 def _element_size(dtype: Any) -> int:
@@ -855,13 +855,13 @@ def _element_size(dtype: Any) -> int:
     return torch.empty((), dtype=dtype or torch.float32).element_size()
 
 
-def _hash_grid_bytes(dim: int, points: int, groups: bool = False) -> int:
-    """A Warp hash grid: cell starts and ends (int32 per cell), then, once built with
-    ``points`` points, point ids and cells reserved at 1.5 x points and doubled for the
-    sort (int32), plus the 64-bit sort keys of a grouped grid."""
-    cells = int(np.prod(HASH_GRID_DIMS[dim]))
-    reserve = points * 3 // 2
-    return 2 * cells * 4 + 2 * 2 * reserve * 4 + (2 * reserve * 8 if groups else 0)
+def _hash_grid_bytes(points: int, all_points: int) -> int:
+    """An engine's cell grid (torchmix.grid.CellGrid) of ``points`` points: bucket starts
+    and ends (int32 each; an engine's grids have at most max(4 x ``all_points``, 2^16)
+    buckets: torchmix.engine.grid_dims), sort keys (int64) and point ids (int32), both
+    doubled for the sort."""
+    cells = min(GRID_MAX_CELLS, max(4 * all_points, 1 << 16))
+    return 2 * cells * 4 + 2 * points * (8 + 4)
 
 
 def _rows_bytes(scene: Scene, es: int, max_neighbors: int, max_boundary: int) -> int:
@@ -887,9 +887,10 @@ def step_memory_bytes(scene: Scene, dtype: Any = None) -> int:
     gradients allocates its intermediates afresh each step (several times more)."""
     es = _element_size(dtype)
     need = _rows_bytes(scene, es, scene.max_neighbors, scene.max_boundary_neighbors)
-    need += _hash_grid_bytes(scene.dim, scene.capacity)
+    every = scene.capacity + scene.boundary_count
+    need += _hash_grid_bytes(scene.capacity, every)
     if scene.boundary_count:
-        need += _hash_grid_bytes(scene.dim, scene.boundary_count)
+        need += _hash_grid_bytes(scene.boundary_count, every)
     return int(need)
 
 
@@ -903,9 +904,9 @@ def _batch_memory_bytes(scenes: tuple, dtype: Any) -> int:
     n = sum(sc.capacity for sc in scenes)
     nb = sum(sc.boundary_count for sc in scenes)
     need += 4 * 3 * n + 4 * nb  # scene ids, live flags, grid groups; boundary scene ids
-    need += _hash_grid_bytes(scenes[0].dim, n, groups=True)
+    need += _hash_grid_bytes(n, n + nb)
     if nb:
-        need += _hash_grid_bytes(scenes[0].dim, nb, groups=True)
+        need += _hash_grid_bytes(nb, n + nb)
     return int(need)
 
 

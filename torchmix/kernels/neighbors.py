@@ -1,4 +1,5 @@
-"""Fixed-capacity neighbour lists from a grouped Warp hash grid (rebuilt every step).
+"""Fixed-capacity neighbour lists from the engine's grouped cell grid (torchmix.grid, rebuilt
+every step: the buckets and order of a grouped Warp hash grid).
 
 The engine stacks B >= 1 scenes into one set of arrays; every fluid row carries its
 scene id ``sid``. The grid is *grouped* by scene id, so a query visits only its own
@@ -25,6 +26,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
+from .. import grid
 from . import sph
 
 HEALTH_FLUID_OVERFLOW = 0
@@ -64,50 +66,67 @@ def build(s):
         return n
 
     @wp.func
-    def periodic_neighbors(
-        grid: wp.uint64,
+    def scan(
+        q: wp.vec3,
+        hf: wp.float32,
+        b: int,
+        starts: wp.array(dtype=wp.int32),
+        ends: wp.array(dtype=wp.int32),
+        ids: wp.array(dtype=wp.int32),
+        keys: wp.array(dtype=wp.int64),
+        dx: int,
+        dy: int,
+        dz: int,
+        G: int,
         i: int,
         p: V,
         x_points: wp.array(dtype=V),
-        b: int,
-        lo: V,
         per: V,
-        h: s,
+        n0: int,
+        n1: int,
+        n2: int,
+        h2: s,
         exclude_self: int,
+        c0: int,
         nbr_out: wp.array2d(dtype=wp.int32),
     ) -> int:
-        """The neighbour list of the point ``p`` of scene ``b`` (periods ``per``, domain
-        corner ``lo``): one query per image shift (mask m over the axes, m = 0 the plain
-        query), j taken where the pair's image is that shift; returns the count (which
-        may exceed the capacity; only the first ``capacity`` are stored)."""
-        s0 = side(p[0], lo[0], per[0], h)
-        s1 = side(p[1], lo[1], per[1], h)
-        s2 = side(p[2], lo[2], per[2], h)
+        """One grid query at the float32 point ``q`` of radius ``hf`` for group ``b``
+        (``wp.hash_grid_query``'s buckets and order: :mod:`torchmix.grid`): each point j
+        whose pair with ``p`` has the image (n0, n1, n2) (0, 0, 0 where ``per`` is 0)
+        and a minimum-image distance below h, appended to row i from count ``c0``;
+        returns the new count (which may exceed the capacity: only the first
+        ``capacity`` are stored)."""
+        inv = wp.float32(1.0) / hf
+        x0 = grid.cell_coord((q[0] - hf) * inv)
+        y0 = grid.cell_coord((q[1] - hf) * inv)
+        z0 = grid.cell_coord((q[2] - hf) * inv)
+        x1 = grid.query_end(x0, grid.cell_coord((q[0] + hf) * inv), dx)
+        y1 = grid.query_end(y0, grid.cell_coord((q[1] + hf) * inv), dy)
+        z1 = grid.query_end(z0, grid.cell_coord((q[2] + hf) * inv), dz)
         cap = nbr_out.shape[1]
-        h2 = h * h
-        c = int(0)
-        for m in range(8):
-            m0 = m & 1
-            m1 = (m >> 1) & 1
-            m2 = (m >> 2) & 1
-            if (m0 == 0 or s0 != 0) and (m1 == 0 or s1 != 0) and (m2 == 0 or s2 != 0):
-                n0 = s0 * m0
-                n1 = s1 * m1
-                n2 = s2 * m2
-                q = p - V(s(float(n0)) * per[0], s(float(n1)) * per[1], s(float(n2)) * per[2])
-                qf = wp.vec3(wp.float32(q[0]), wp.float32(q[1]), wp.float32(q[2]))
-                query = wp.hash_grid_query(grid, qf, wp.float32(h), b)
-                j = int(0)
-                while wp.hash_grid_query_next(query, j):
-                    if exclude_self == 0 or j != i:
-                        d = p - x_points[j]
-                        if (image_index(d[0], per[0]) == n0 and image_index(d[1], per[1]) == n1
-                                and image_index(d[2], per[2]) == n2):
-                            dd = image(d, per)
-                            if wp.dot(dd, dd) < h2:
-                                if c < cap:
-                                    nbr_out[i, c] = wp.int32(j)
-                                c += 1
+        c = c0
+        for cz in range(z0, z1 + 1):
+            for cy in range(y0, y1 + 1):
+                for cx in range(x0, x1 + 1):
+                    cell = grid.bucket(cx, cy, cz, dx, dy, dz)
+                    lo = starts[cell]
+                    hi = ends[cell]
+                    if G > 1:  # the group's sub-range of the bucket
+                        key = wp.int64(cell) * wp.int64(G) + wp.int64(b)
+                        lo = grid.lower_bound(keys, lo, hi, key)
+                        hi = grid.lower_bound(keys, lo, hi, key + wp.int64(1))
+                    for k in range(lo, hi):
+                        j = int(ids[k])
+                        if exclude_self == 0 or j != i:
+                            d = p - x_points[j]
+                            if (image_index(d[0], per[0]) == n0
+                                    and image_index(d[1], per[1]) == n1
+                                    and image_index(d[2], per[2]) == n2):
+                                dd = image(d, per)
+                                if wp.dot(dd, dd) < h2:
+                                    if c < cap:
+                                        nbr_out[i, c] = wp.int32(j)
+                                    c += 1
         return c
 
     @wp.kernel
@@ -118,7 +137,14 @@ def build(s):
 
     @wp.kernel
     def neighbor_list(
-        grid: wp.uint64,
+        starts: wp.array(dtype=wp.int32),
+        ends: wp.array(dtype=wp.int32),
+        ids: wp.array(dtype=wp.int32),
+        keys: wp.array(dtype=wp.int64),
+        dx: int,
+        dy: int,
+        dz: int,
+        G: int,
         x_query: wp.array(dtype=V),
         x_points: wp.array(dtype=V),
         sid: wp.array(dtype=wp.int32),
@@ -145,22 +171,26 @@ def build(s):
         b = sid[i]
         cap = nbr_out.shape[1]
         per = period[b]
+        lo_b = lo[b]
+        hf = wp.float32(h)
+        h2 = h * h
+        # the image shifts a point within h of a periodic side queries (0: the plain one)
+        s0 = side(p[0], lo_b[0], per[0], h)
+        s1 = side(p[1], lo_b[1], per[1], h)
+        s2 = side(p[2], lo_b[2], per[2], h)
         c = int(0)
-        if per[0] > s(0.0) or per[1] > s(0.0) or per[2] > s(0.0):
-            c = periodic_neighbors(grid, i, p, x_points, int(b), lo[b], per, h, exclude_self,
-                                   nbr_out)
-        else:
-            pf = wp.vec3(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
-            query = wp.hash_grid_query(grid, pf, wp.float32(h), int(b))
-            j = int(0)
-            h2 = h * h
-            while wp.hash_grid_query_next(query, j):
-                if exclude_self == 0 or j != i:
-                    d = p - x_points[j]
-                    if wp.dot(d, d) < h2:
-                        if c < cap:
-                            nbr_out[i, c] = wp.int32(j)
-                        c += 1
+        for m in range(8):
+            m0 = m & 1
+            m1 = (m >> 1) & 1
+            m2 = (m >> 2) & 1
+            if (m0 == 0 or s0 != 0) and (m1 == 0 or s1 != 0) and (m2 == 0 or s2 != 0):
+                n0 = s0 * m0
+                n1 = s1 * m1
+                n2 = s2 * m2
+                q = p - V(s(float(n0)) * per[0], s(float(n1)) * per[1], s(float(n2)) * per[2])
+                qf = wp.vec3(wp.float32(q[0]), wp.float32(q[1]), wp.float32(q[2]))
+                c = scan(qf, hf, int(b), starts, ends, ids, keys, dx, dy, dz, G, i, p,
+                         x_points, per, n0, n1, n2, h2, exclude_self, c, nbr_out)
         if c > cap:
             wp.atomic_add(health, b * HEALTH_SIZE + health_slot, 1)
             c = cap
