@@ -91,6 +91,8 @@ class BatchedScene:
         ref = states[0]
         K = self.phase_count
         xs, vs, als, acs, ks, ts = [], [], [], [], [], []
+        solids = any(sc.solids for sc in self.scenes)
+        Rs, Es = [], []
         for b, (sc, st) in enumerate(zip(self.scenes, states, strict=True)):
             require_state(st, f"BatchedScene.stack: states[{b}]")
             if st.scene is not sc:
@@ -105,6 +107,12 @@ class BatchedScene:
             als.append(torch.nn.functional.pad(st.alpha, (0, K - sc.phase_count)))
             acs.append(st.accel)
             ts.append(st.t.reshape(1).to(torch.float64))
+            if solids:  # (fluid scenes' rows: identity rotations, zero plastic strain)
+                D = self.dim
+                eye = torch.eye(D, dtype=ref.dtype, device=ref.device)
+                Rs.append(eye.expand(sc.capacity, D, D) if st.R is None else st.R)
+                Es.append(torch.zeros(sc.capacity, D, D, dtype=ref.dtype, device=ref.device)
+                          if st.eps_p is None else st.eps_p)
             if sc.warm_start:
                 ks.append(torch.zeros(sc.capacity, dtype=ref.dtype, device=ref.device)
                           if st.kappa is None else st.kappa)
@@ -112,7 +120,9 @@ class BatchedScene:
         return BatchedState(x=torch.cat(xs), v=torch.cat(vs), alpha=torch.cat(als),
                             accel=torch.cat(acs), t=torch.cat(ts), batch=self, kappa=kappa,
                             info=[dict(st.info) for st in states],
-                            active=tuple(int(st.active_count) for st in states))
+                            active=tuple(int(st.active_count) for st in states),
+                            R=torch.cat(Rs) if solids else None,
+                            eps_p=torch.cat(Es) if solids else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,6 +141,8 @@ class BatchedState:
     kappa: torch.Tensor | None = None
     info: list = field(default_factory=list)
     active: tuple[int, ...] | None = None
+    R: torch.Tensor | None = None
+    eps_p: torch.Tensor | None = None
 
     @property
     def active_counts(self) -> tuple[int, ...]:
@@ -148,10 +160,13 @@ class BatchedState:
         """Scene b's own State (rows and phases of that scene; tensors are views)."""
         sc, r = self.batch.scenes[b], self.batch.rows(b)
         kappa = self.kappa[r] if self.kappa is not None else None
+        R = self.R[r] if self.R is not None and sc.solids else None
+        eps_p = self.eps_p[r] if self.eps_p is not None and sc.solids else None
         return State(x=self.x[r], v=self.v[r], alpha=self.alpha[r, : sc.phase_count],
                      accel=self.accel[r], t=self.t[b].clone(), scene=sc,
                      info=dict(self.info[b]) if self.info else {},
-                     active_count=self.active_counts[b], kappa=kappa, _trusted=True)
+                     active_count=self.active_counts[b], kappa=kappa, R=R, eps_p=eps_p,
+                     _trusted=True)
 
     def to(self, device: Any) -> BatchedState:
         """The same batched state on another device (one copy per tensor, e.g. to read
@@ -161,7 +176,8 @@ class BatchedState:
 
         return BatchedState(x=cv(self.x), v=cv(self.v), alpha=cv(self.alpha),
                             accel=cv(self.accel), t=cv(self.t), batch=self.batch,
-                            kappa=cv(self.kappa), info=self.info, active=self.active)
+                            kappa=cv(self.kappa), info=self.info, active=self.active,
+                            R=cv(self.R), eps_p=cv(self.eps_p))
 
     def split(self) -> list[State]:
         """One State per scene, in the order of the batch's scenes."""
@@ -175,13 +191,13 @@ def _solver_for(batch: BatchedScene, device: torch.device, dtype: torch.dtype) -
 
 def _frame(state: BatchedState) -> Frame:
     return Frame(state.x, state.v, state.alpha, state.accel, state.kappa, state.t,
-                 tuple(state.active_counts), state.info)
+                 tuple(state.active_counts), state.info, R=state.R, eps_p=state.eps_p)
 
 
 def _state(frame: Frame, like: BatchedState) -> BatchedState:
     return BatchedState(x=frame.x, v=frame.v, alpha=frame.alpha, accel=frame.accel,
                         t=frame.t, batch=like.batch, kappa=frame.kappa, info=frame.info,
-                        active=frame.active)
+                        active=frame.active, R=frame.R, eps_p=frame.eps_p)
 
 
 def step(state: BatchedState) -> BatchedState:

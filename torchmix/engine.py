@@ -160,7 +160,10 @@ class Frame:
     phase count), ``kappa`` [N] (the warm-start stiffness, or None), ``t`` [B] float64
     (s), ``active`` the active rows of each scene (the first ``active[b]`` of its
     capacity), ``info`` one dict per scene (the solves' statistics of the step that
-    made the frame)."""
+    made the frame); with elastic solids (``Scene.solids``) ``R`` [N, D, D] the rows'
+    rotations (identity on fluid rows; the 3D extraction's warm start) and ``eps_p``
+    [N, D, D] their plastic strain (zeros: the coupled solids are elastic), else None.
+    """
 
     x: torch.Tensor
     v: torch.Tensor
@@ -170,6 +173,8 @@ class Frame:
     t: torch.Tensor
     active: tuple[int, ...]
     info: list = field(default_factory=list)
+    R: torch.Tensor | None = None
+    eps_p: torch.Tensor | None = None
 
     def tensors(self) -> tuple:
         return (self.x, self.v, self.alpha, self.accel, self.kappa)
@@ -218,6 +223,9 @@ class _Step:
         self.e, self.grad, self.pressure_gradient = engine, grad, pressure_gradient
         self.iterations = {} if iterations is None else iterations
         self.err: torch.Tensor | None = None  # the error sums of the latest test
+        self.R_in: torch.Tensor | None = None  # the solids' rotations (Engine._elastic)
+        self.R_new: torch.Tensor | None = None
+        self.elastic_iterations: list[int] | None = None
         self.live = engine._t["live"].clone() if grad else engine._t["live"]
 
     def op(self, kernel, inputs: list, outputs: list) -> tuple:
@@ -327,6 +335,7 @@ class Engine:
             vols += [sc.boundary.volume] + [bd.volume for bd in sc.bodies]
         self.table("vol_b", np.concatenate(vols) if vols else np.zeros(0))
         t["xbf"].copy_(t["xb"])
+        self._init_solids()
         # strategies
         self.mixture = mixture_models.get(mixture_name)(self)
         self.pressure = pressure_solvers.get(s0.solver)(self)
@@ -424,6 +433,65 @@ class Engine:
             self.bgrid = wp.HashGrid(*dims, device=self.wp_device)
             with self._stream_scope():
                 self.bgrid.build(self._w["xbf"], float(self.h), groups=self._w["bsid"])
+
+    # -- elastic solids --------------------------------------------------------------
+    def _init_solids(self) -> None:
+        """The scenes' elastic bodies (``Scene.solids``): one
+        :class:`torchmix.solids.ElasticSolid` each, built on its rows' initial positions
+        (the rest shape: its neighbourhoods and correction matrices, fixed), with the
+        fluid's support h and rest volume V0; ``solid`` [N] int32, 1 on solid rows (the
+        phase step's mask). Each body solves its own implicit system, so that a scene's
+        bodies give the same floats alone and in a batch."""
+        from .solids import ElasticSolid
+
+        self.solid_bodies: list[tuple] = []
+        flag = np.zeros(self.N, np.int32)
+        for b, sc in enumerate(self.scenes):
+            for body in sc.solids:
+                rows = self.starts[b] + body.rows
+                flag[rows] = 1
+                X = torch.as_tensor(sc.initial_x[body.rows], dtype=self.dtype,
+                                    device=self.device)
+                solid = ElasticSolid(
+                    X, spacing=sc.spacing, youngs_modulus=body.youngs_modulus,
+                    poisson_ratio=body.poisson_ratio, density=sc.densities[body.phase],
+                    gravity=sc.gravity, support_factor=sc.support_factor,
+                    volume=self.V0, damping=body.damping, hourglass=body.hourglass,
+                    tol=body.tol, device=self.device, dtype=self.dtype)
+                idx = torch.as_tensor(rows, dtype=torch.int64, device=self.device)
+                self.solid_bodies.append((b, body.phase, idx, solid))
+        self.table("solid", flag, torch.int32)
+
+    def _elastic(self, c: _Step, tabs: dict, x: torch.Tensor, v_star: torch.Tensor
+                 ) -> torch.Tensor:
+        """The elastic pass (docs/solids.md): the solid rows' predicted velocity from the
+        implicit elastic solve ``(M (1 + c dt) - dt^2 K) v' = M v* + dt f(x)`` of each
+        body (v* [N, 3] the velocity after gravity and viscosity, x [N, 3] [m]); their
+        masses rho_k V0 from the tables (differentiable in the densities). Sets
+        ``c.R_new`` [N, D, D]; returns the new v* [N, 3] (fluid rows unchanged)."""
+        D = self.D
+        R = c.R_in
+        if R is None:
+            R = torch.eye(D, dtype=self.dtype, device=self.device).expand(self.N, D, D)
+        v_star = v_star.clone()
+        R_new = R.clone()
+        eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
+        its = [0] * self.B
+        for b, phase, idx, solid in self.solid_bodies:
+            Rb = R.index_select(0, idx)
+            if D == 2:
+                Rb = torch.nn.functional.pad(Rb, (0, 1, 0, 1)) + eye3 * torch.tensor(
+                    [0.0, 0.0, 1.0], dtype=self.dtype, device=self.device)
+            mass = (tabs["rho_k"][b, phase] * self.V0).expand(idx.shape[0]).contiguous()
+            epsp = torch.zeros(idx.shape[0], 3, 3, dtype=self.dtype, device=self.device)
+            u, Rs = solid.implicit_velocity(x.index_select(0, idx), v_star.index_select(0, idx),
+                                            Rb.contiguous(), epsp, self.dt, mass)
+            its[b] += int(solid.last_solve.get("cg_iterations", 0))
+            v_star = v_star.index_copy(0, idx, u)
+            R_new = R_new.index_copy(0, idx, Rs[:, :D, :D])
+        c.R_new = R_new
+        c.elastic_iterations = its
+        return v_star if c.grad else self._t["v_star"].copy_(v_star)
 
     # -- buffers and tables ----------------------------------------------------------
     def buffer(self, name: str, *shape: int, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -767,7 +835,8 @@ class Engine:
         """Whether a step of ``frame`` records for autograd."""
         p = () if params is None else params.tensors()
         return torch.is_grad_enabled() and any(
-            u is not None and u.requires_grad for u in (*frame.tensors(), *p))
+            u is not None and u.requires_grad
+            for u in (*frame.tensors(), frame.R, frame.eps_p, *p))
 
     def step(self, frame: Frame, params: Params | None = None, *,
              pressure_gradient: str = "unrolled", iterations: dict | None = None) -> Frame:
@@ -808,8 +877,10 @@ class Engine:
                     xb, vb = xb.clone(), vb.clone()
             inputs = (x, v, accel, alpha, xb, vb, warm)
             self._build_grids(c, x)
+            c.R_in = frame.R
             if (grad or self.device.type != "cuda" or not STEP_GRAPHS
-                    or tabs is not self._tables0):
+                    or tabs is not self._tables0 or self.solid_bodies):
+                # (the elastic CG tests its convergence on the host: not in a graph)
                 out = self._core(c, tabs, *inputs)
             else:  # the whole step's launches as one CUDA graph (its solves device loops)
                 key = ("step", warm is not None)
@@ -841,9 +912,16 @@ class Engine:
             if not grad:
                 alpha_new = alpha_new.clone()
                 kappa_out = None if kappa_out is None else kappa_out.clone()
+            R_out, eps_out = frame.R, frame.eps_p
+            if self.solid_bodies:
+                R_out = c.R_new
+                for b in range(self.B):
+                    info[b]["elastic_iterations"] = c.elastic_iterations[b]
+                if eps_out is None:
+                    eps_out = torch.zeros_like(R_out)
             return Frame(x=self._export(c, x_new), v=self._export(c, v_new), alpha=alpha_new,
                          accel=self._export(c, accel_new), kappa=kappa_out, t=frame.t + dt,
-                         active=active, info=info)
+                         active=active, info=info, R=R_out, eps_p=eps_out)
 
     def _core(self, c: _Step, tabs: dict, x, v, accel, alpha, xb, vb, warm) -> tuple:
         """The step's launches from its inputs (on the fast path: the engine's buffers,
@@ -898,6 +976,8 @@ class Engine:
         ], [c.new("v_star")])
         if self.wall_lift:  # the walls' hydrostatic pressure (Scene.wall_pressure)
             (v_star,) = c.op(self.kp.wall_lift, [gamma, lift, dt, v_star], [c.new("v_star")])
+        if self.solid_bodies:  # 4b. the solids' implicit elastic pass
+            v_star = self._elastic(c, tabs, x, v_star)
         # 5. pressure
         v_new, kappa_out = self.pressure.density(c, g, v_star, warm)
         # 6. advect
@@ -1074,17 +1154,17 @@ def checkpointed_step(engine: Engine, frame: Frame, params: Params,
     iterations: dict = {}
     box: dict = {}
 
-    def run(x, v, alpha, accel, kappa, *ptensors):
-        f = Frame(x, v, alpha, accel, kappa, frame.t, frame.active)
+    def run(x, v, alpha, accel, kappa, R, eps_p, *ptensors):
+        f = Frame(x, v, alpha, accel, kappa, frame.t, frame.active, R=R, eps_p=eps_p)
         out = engine.step(f, Params(*ptensors), pressure_gradient=pressure_gradient,
                           iterations=iterations)
         box.setdefault("out", out)
-        return out.x, out.v, out.alpha, out.accel, out.kappa
+        return out.x, out.v, out.alpha, out.accel, out.kappa, out.R, out.eps_p
 
-    x, v, alpha, accel, kappa = torch.utils.checkpoint.checkpoint(
-        run, *frame.tensors(), *params.tensors(), use_reentrant=False)
+    x, v, alpha, accel, kappa, R, eps_p = torch.utils.checkpoint.checkpoint(
+        run, *frame.tensors(), frame.R, frame.eps_p, *params.tensors(), use_reentrant=False)
     out = box["out"]
-    return Frame(x, v, alpha, accel, kappa, out.t, out.active, out.info)
+    return Frame(x, v, alpha, accel, kappa, out.t, out.active, out.info, R=R, eps_p=eps_p)
 
 
 PRESSURE_GRADIENTS = ("unrolled", "recompute")

@@ -258,6 +258,72 @@ class BandForce:
 
 
 @dataclass(frozen=True, eq=False)
+class ElasticBody:
+    """An elastic solid of a scene (Peer et al. 2018 corotated linear elasticity, the
+    implicit pass of :mod:`torchmix.solids`), coupled to the liquids through the shared
+    pressure solves (docs/solids.md).
+
+    Its particles are rows of the scene's state: ``rows`` index ``Scene.initial_x``, and
+    their initial positions are the body's rest shape. They are a phase of the mixture:
+    their ``initial_alpha`` rows are one-hot of ``phase`` (whose density
+    ``Scene.densities[phase]`` is the body's density [kg/m^3]), no fluid row holds that
+    phase, and the phase step never exchanges it.
+
+    Attributes:
+        rows: int indices [n] (n >= 2) into ``Scene.initial_x``.
+        phase: the body's phase index k (0 <= k < K).
+        youngs_modulus: E [Pa] (> 0).
+        poisson_ratio: nu in (-1, 0.5).
+        hourglass: the zero-energy-mode stiffness as a fraction of E
+            (:data:`torchmix.solids.HOURGLASS` by default, 0 turns it off).
+        damping: mass-proportional damping c [1/s] of the implicit elastic pass (>= 0;
+            it damps the body's velocity, not its equilibrium).
+        tol: relative residual of the elastic CG solve (None: 1e-8 in float64, 1e-5 in
+            float32, :class:`torchmix.solids.ElasticSolid`).
+    """
+
+    rows: Any
+    phase: int
+    youngs_modulus: float
+    poisson_ratio: float
+    hourglass: float = 0.1
+    damping: float = 0.0
+    tol: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.tol is not None and not (math.isfinite(float(self.tol)) and
+                                         0 < float(self.tol) < 1):
+            raise SceneError(f"ElasticBody.tol must be in (0, 1) or None, got {self.tol!r}")
+        rows = np.asarray(self.rows)
+        if rows.ndim != 1 or rows.size < 2 or not np.issubdtype(rows.dtype, np.integer):
+            raise SceneError(f"ElasticBody.rows must be >= 2 integer row indices into "
+                             f"initial_x, got shape {rows.shape} dtype {rows.dtype}")
+        if len(np.unique(rows)) != rows.size:
+            raise SceneError("ElasticBody.rows has repeated indices; list each row once")
+        object.__setattr__(self, "rows", np.ascontiguousarray(rows.astype(np.int64)))
+        if isinstance(self.phase, bool) or not isinstance(self.phase, (int, np.integer)):
+            raise SceneError(f"ElasticBody.phase must be an int phase index, got {self.phase!r}")
+        object.__setattr__(self, "phase", int(self.phase))
+        E, nu = float(self.youngs_modulus), float(self.poisson_ratio)
+        if not (math.isfinite(E) and E > 0):
+            raise SceneError(f"ElasticBody.youngs_modulus must be a positive E [Pa], got {E!r}")
+        if not (math.isfinite(nu) and -1.0 < nu < 0.5):
+            raise SceneError(f"ElasticBody.poisson_ratio must lie in (-1, 0.5), got {nu!r}; "
+                             "use e.g. 0.49 for a nearly incompressible solid")
+        for name in ("hourglass", "damping"):
+            val = float(getattr(self, name))
+            if not (math.isfinite(val) and val >= 0):
+                raise SceneError(f"ElasticBody.{name} must be >= 0, got {val!r}")
+            object.__setattr__(self, name, val)
+        object.__setattr__(self, "youngs_modulus", E)
+        object.__setattr__(self, "poisson_ratio", nu)
+
+    @property
+    def count(self) -> int:
+        return int(self.rows.size)
+
+
+@dataclass(frozen=True, eq=False)
 class Scene:
     """Static description of a multiphase SPH simulation (immutable).
 
@@ -333,6 +399,9 @@ class Scene:
             tolerances in about half the iterations. Off by default (results then
             differ from the cold solver's within the tolerances); ignored by the other
             solvers. The divergence solve always starts cold (it runs 1 iteration).
+        solids: elastic bodies (:class:`ElasticBody`) among the rows of ``initial_x``,
+            each a phase of the mixture (default none). Needs ``mixture`` "dfmm" or
+            "none", no periodic axis and no emitters.
     """
 
     dim: int
@@ -372,6 +441,7 @@ class Scene:
     body_force: BandForce | None = None
     negative_pressure: bool = False
     no_slip: str = "particles"
+    solids: tuple = ()
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
     _auto_capacity: bool = field(default=True, repr=False)
 
@@ -509,6 +579,7 @@ class Scene:
                 raise SceneError(f"bodies[{i}].x must have {D} columns for dim={D}")
         self._check_periodic(D, lo, hi, x0)
         self._check_body_force(D, lo, hi)
+        self._check_solids(x0, a0)
         set_(self, "emitters", tuple(self.emitters))
         for i, em in enumerate(self.emitters):
             if em.dim != D or len(em.alpha) != len(dens):
@@ -553,6 +624,61 @@ class Scene:
                 f"{courant:.3f} > {CFL_MAX}; use dt <= "
                 f"{CFL_MAX * self.spacing / self.speed_scale:.3g} s"
             )
+
+    def _check_solids(self, x0: np.ndarray, a0: np.ndarray) -> None:
+        """Check ``solids``: ElasticBody items whose rows exist, do not overlap, are
+        one-hot of their phase, which no other row holds."""
+        set_ = object.__setattr__
+        solids = tuple(self.solids)
+        set_(self, "solids", solids)
+        if not solids:
+            return
+        K, n = len(self.densities), x0.shape[0]
+        if self.mixture == "ren2014":
+            raise SceneError("solids need mixture='dfmm' or 'none' (ren2014's clamp and "
+                             "renormalisation would exchange the solid phase)")
+        if self.periodic is not None and any(self.periodic):
+            raise SceneError("solids are not supported in periodic scenes (the rest shape's "
+                             "neighbourhoods are not minimum-imaged); set periodic=None")
+        if self.emitters:
+            raise SceneError("solids with emitters are not supported yet; drop one of them")
+        used = np.zeros(n, bool)
+        phases = set()
+        for i, body in enumerate(solids):
+            if not isinstance(body, ElasticBody):
+                raise SceneError(f"solids[{i}] must be a torchmix.scene.ElasticBody, got "
+                                 f"{type(body).__name__}")
+            r = body.rows
+            if r.min() < 0 or r.max() >= n:
+                raise SceneError(f"solids[{i}].rows must index initial_x (0..{n - 1}), got "
+                                 f"{int(r.min())}..{int(r.max())}")
+            if used[r].any():
+                raise SceneError(f"solids[{i}].rows overlap another solid's rows")
+            used[r] = True
+            if not 0 <= body.phase < K:
+                raise SceneError(f"solids[{i}].phase={body.phase} is not a phase of the "
+                                 f"scene (K = {K})")
+            if body.phase in phases:
+                raise SceneError(f"solids[{i}].phase={body.phase} is another solid's phase; "
+                                 "give each solid its own phase")
+            phases.add(body.phase)
+            onehot = np.zeros(K)
+            onehot[body.phase] = 1.0
+            if not np.array_equal(a0[r], np.broadcast_to(onehot, (r.size, K))):
+                raise SceneError(f"solids[{i}]: initial_alpha of its rows must be one-hot of "
+                                 f"phase {body.phase}")
+        for k in phases:
+            if (a0[~used, k] != 0).any():
+                raise SceneError(f"phase {k} is a solid's phase but fluid rows hold a "
+                                 "fraction of it; set their initial_alpha[:, k] to 0")
+
+    @property
+    def solid_rows(self) -> np.ndarray:
+        """int32 [N]: 1 on the rows of elastic solids, 0 elsewhere (capacity rows)."""
+        flag = np.zeros(self.capacity, np.int32)
+        for body in self.solids:
+            flag[body.rows] = 1
+        return flag
 
     def _check_periodic(self, D: int, lo: tuple, hi: tuple, x0: np.ndarray) -> None:
         """Check ``periodic`` (D bools; None -> all False): periods of at least

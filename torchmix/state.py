@@ -68,6 +68,12 @@ class State:
             states); the next step starts its density solve from it. Recorded steps
             return it with its autograd history, so rollout gradients include the warm
             start.
+        R: with elastic solids (``scene.solids``): the rows' rotations [N, D, D] (the
+            polar rotation of each solid particle's deformation gradient at the last
+            step, the 3D extraction's warm start; identity on fluid rows); None without
+            solids.
+        eps_p: with elastic solids: the rows' plastic strain [N, D, D] (material frame;
+            zeros: the coupled solids are elastic); None without solids.
     """
 
     x: torch.Tensor
@@ -79,6 +85,8 @@ class State:
     info: dict = field(default_factory=dict)
     active_count: int | None = None
     kappa: torch.Tensor | None = None
+    R: torch.Tensor | None = None
+    eps_p: torch.Tensor | None = None
     _trusted: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -88,7 +96,8 @@ class State:
         object.__setattr__(self, "_trust_stamp", _stamp(self._tensors()) if self._trusted else None)
 
     def _tensors(self) -> tuple:
-        return (self.x, self.v, self.alpha, self.accel, self.t, self.kappa)
+        return (self.x, self.v, self.alpha, self.accel, self.t, self.kappa, self.R,
+                self.eps_p)
 
     def is_trusted(self) -> bool:
         """True for a state made by a step whose tensors have not changed since (no
@@ -109,8 +118,13 @@ class State:
         alpha[n:, 0] = 1.0
         zeros = torch.zeros_like(x)
         t = torch.zeros((), dtype=torch.float64, device=dev)
+        R = eps_p = None
+        if scene.solids:
+            D = scene.dim
+            R = torch.eye(D, dtype=dtype, device=dev).expand(cap, D, D).clone()
+            eps_p = torch.zeros_like(R)
         return State(x=x, v=zeros, alpha=alpha, accel=zeros.clone(), t=t, scene=scene,
-                     active_count=n)
+                     active_count=n, R=R, eps_p=eps_p)
 
     @property
     def device(self) -> torch.device:
@@ -124,7 +138,7 @@ class State:
         """A copy with some fields replaced; it is validated again when stepped."""
         fields = dict(
             x=self.x, v=self.v, alpha=self.alpha, accel=self.accel, t=self.t, scene=self.scene,
-            active_count=self.active_count, kappa=self.kappa,
+            active_count=self.active_count, kappa=self.kappa, R=self.R, eps_p=self.eps_p,
         )
         fields.update(changes)
         return State(**fields)
@@ -138,6 +152,8 @@ class State:
             x=cv(self.x), v=cv(self.v), alpha=cv(self.alpha), accel=cv(self.accel),
             t=self.t.to(device=device), scene=self.scene, active_count=self.active_count,
             kappa=None if self.kappa is None else cv(self.kappa),
+            R=None if self.R is None else cv(self.R),
+            eps_p=None if self.eps_p is None else cv(self.eps_p),
         )
 
     def phase_volume(self) -> torch.Tensor:
@@ -199,6 +215,20 @@ class State:
             if not bool(torch.isfinite(k[:n]).all()):
                 raise StateError("kappa has NaN/inf entries; pass kappa=None to start the "
                                  "density solve cold")
+        for name in ("R", "eps_p"):
+            m = getattr(self, name)
+            if not sc.solids:
+                if m is not None:
+                    raise StateError(f"{name} must be None: the scene has no solids")
+                continue
+            if not isinstance(m, torch.Tensor):
+                raise StateError(f"{name} must be a [{N}, {D}, {D}] tensor: the scene has "
+                                 "elastic solids; start from scene.initial_state()")
+            if tuple(m.shape) != (N, D, D) or m.dtype != ref.dtype or m.device != ref.device:
+                raise StateError(f"{name} must be a [{N}, {D}, {D}] {ref.dtype} tensor on "
+                                 f"{ref.device}, got {list(m.shape)} {m.dtype} on {m.device}")
+            if not bool(torch.isfinite(m[:n]).all()):
+                raise StateError(f"{name} has NaN/inf entries; the state is not usable")
         if not isinstance(self.t, torch.Tensor) or self.t.numel() != 1:
             raise StateError("t must be a 1-element tensor (simulated time in s)")
         if n == 0:

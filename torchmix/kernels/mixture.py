@@ -132,8 +132,12 @@ def build(s):
         dt: s,
         guard_count: wp.array(dtype=wp.int32),
         per: V,
+        solid: wp.array(dtype=wp.int32),
+        skip_solid: int,
     ) -> AV:
-        """dt * sum_j (separation + diffusion flux) per phase (entries >= K are 0)."""
+        """dt * sum_j (separation + diffusion flux) per phase (entries >= K are 0); with
+        ``skip_solid`` the pairs whose neighbour j is a solid row (``solid[j]`` != 0) carry
+        no flux (``solid`` is read only then)."""
         K = alpha.shape[1]
         xi = x[i]
         wi = cm * (g - accel_new[i])
@@ -142,24 +146,29 @@ def build(s):
         change = AV()
         for n in range(count[i]):
             j = nbr[i, n]
-            d = image(xi - x[j], per)
-            gw = kernel_grad(d, h, sigma)
-            vij = s(0.5) * (V0 / rho_hat[i] + V0 / rho_hat[j])
-            wj = cm * (g - accel_new[j])
-            rmj = rho0[j]
-            sep_ok = pair_separation_ok(i, j, alpha, rho_k, rmi, rmj, wi, wj, gw, vij, dt)
-            if sep_ok == 0:
-                wp.atomic_add(guard_count, 0, 1)
-            lap = s(2.0) * dm * vij * wp.dot(d, gw) / (wp.dot(d, d) + eps)
-            for kk in range(K):
-                ai = alpha[i, kk]
-                aj = alpha[j, kk]
-                delta = dt * lap * (ai - aj)
-                if sep_ok == 1:
-                    fi = (ai * (rho_k[kk] - rmi) / rmi) * wi
-                    fj = (aj * (rho_k[kk] - rmj) / rmj) * wj
-                    delta -= dt * vij * wp.dot(fi + fj, gw)
-                change[kk] += delta
+            fluid_pair = int(1)
+            if skip_solid != 0:
+                if solid[j] != 0:
+                    fluid_pair = 0
+            if fluid_pair == 1:
+                d = image(xi - x[j], per)
+                gw = kernel_grad(d, h, sigma)
+                vij = s(0.5) * (V0 / rho_hat[i] + V0 / rho_hat[j])
+                wj = cm * (g - accel_new[j])
+                rmj = rho0[j]
+                sep_ok = pair_separation_ok(i, j, alpha, rho_k, rmi, rmj, wi, wj, gw, vij, dt)
+                if sep_ok == 0:
+                    wp.atomic_add(guard_count, 0, 1)
+                lap = s(2.0) * dm * vij * wp.dot(d, gw) / (wp.dot(d, d) + eps)
+                for kk in range(K):
+                    ai = alpha[i, kk]
+                    aj = alpha[j, kk]
+                    delta = dt * lap * (ai - aj)
+                    if sep_ok == 1:
+                        fi = (ai * (rho_k[kk] - rmi) / rmi) * wi
+                        fj = (aj * (rho_k[kk] - rmj) / rmj) * wj
+                        delta -= dt * vij * wp.dot(fi + fj, gw)
+                    change[kk] += delta
         return change
 
     @wp.func
@@ -221,7 +230,46 @@ def build(s):
             return
         change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k[b],
                               gravity[b], Cm[b], Dm[b], V0, h, sigma, dt, guard_count,
-                              period[b])
+                              period[b], sid, 0)
+        write_exchange(i, alpha, change, alpha_out)
+
+    @wp.kernel
+    def phase_exchange_solids(
+        x: wp.array(dtype=V),
+        alpha: wp.array2d(dtype=s),
+        accel_new: wp.array(dtype=V),
+        nbr: wp.array2d(dtype=wp.int32),
+        count: wp.array(dtype=wp.int32),
+        rho_hat: wp.array(dtype=s),
+        rho0: wp.array(dtype=s),
+        rho_k: wp.array2d(dtype=s),
+        sid: wp.array(dtype=wp.int32),
+        period: wp.array(dtype=V),
+        gravity: wp.array(dtype=V),
+        Cm: wp.array(dtype=s),
+        Dm: wp.array(dtype=s),
+        mix: wp.array(dtype=wp.int32),
+        solid: wp.array(dtype=wp.int32),
+        V0: s,
+        h: s,
+        sigma: s,
+        dt: s,
+        alpha_out: wp.array2d(dtype=s),
+        guard_count: wp.array(dtype=wp.int32),
+    ):
+        """:func:`phase_exchange` in an engine with elastic solids: rows with ``solid`` [N]
+        != 0 keep their (one-hot) fractions, and no pair with a solid row carries a flux
+        (both sides skip it, so each phase's volume is still conserved exactly). Fluid
+        rows away from solids get the same floats as :func:`phase_exchange`."""
+        i = wp.tid()
+        b = sid[i]
+        if mix[b] == 0 or solid[i] != 0:
+            for kk in range(alpha.shape[1]):
+                alpha_out[i, kk] = alpha[i, kk]
+            return
+        change = exchange_sum(i, x, alpha, accel_new, nbr, count, rho_hat, rho0, rho_k[b],
+                              gravity[b], Cm[b], Dm[b], V0, h, sigma, dt, guard_count,
+                              period[b], solid, 1)
         write_exchange(i, alpha, change, alpha_out)
 
     GV = wp.types.vector(3, s)
@@ -373,6 +421,7 @@ def build(s):
             alpha_out[i, kk] = a
 
     return SimpleNamespace(drift_stress=drift_stress, phase_exchange=phase_exchange, M=M,
+                           phase_exchange_solids=phase_exchange_solids,
                            alpha_gradient=alpha_gradient, ren_drift=ren_drift,
                            ren_exchange=ren_exchange, drift_tau=drift_tau,
                            exchange_sum=exchange_sum, write_exchange=write_exchange)

@@ -19,10 +19,13 @@ class DFMM(MixtureModel):
 
     def exchange(self, c, g, accel_new):
         e, t, tabs = self.e, self.e._t, g["tabs"]
-        (alpha_new, _) = c.op(e.km.phase_exchange, [
-            g["x"], g["alpha"], accel_new, g["nbr"], g["count"], g["rho_hat"], g["rho0"],
-            tabs["rho_k"], t["sid"], t["period"], tabs["gravity"], tabs["Cm"], tabs["Dm"],
-            t["mix"], e.V0,
-            e.h, e.sigma, e.dt,
-        ], [c.new("alpha_new"), t["guard"]])
+        common = [g["x"], g["alpha"], accel_new, g["nbr"], g["count"], g["rho_hat"],
+                  g["rho0"], tabs["rho_k"], t["sid"], t["period"], tabs["gravity"],
+                  tabs["Cm"], tabs["Dm"], t["mix"]]
+        if e.solid_bodies:  # solid rows keep their phase, pairs with them carry no flux
+            kernel, inputs = e.km.phase_exchange_solids, common + [t["solid"]]
+        else:
+            kernel, inputs = e.km.phase_exchange, common
+        (alpha_new, _) = c.op(kernel, inputs + [e.V0, e.h, e.sigma, e.dt],
+                              [c.new("alpha_new"), t["guard"]])
         return alpha_new

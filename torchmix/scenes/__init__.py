@@ -559,3 +559,8 @@ def taylor_green(
         initial_alpha=np.ones((len(x), 1)), gravity=(0.0, 0.0), speed_scale=speed,
         periodic=(True, True), **scene_kw,
     )
+
+
+from .solids import floating_body, solid_tank  # noqa: E402  (elastic solids, issue #17)
+
+__all__ += ["floating_body", "solid_tank"]

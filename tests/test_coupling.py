@@ -1,0 +1,171 @@
+"""Elastic solids coupled to the liquids in the one engine (issue #17, docs/solids.md).
+
+References and tolerances, in one place:
+- Archimedes (2D): a block of half the water's density floats with half its volume
+  submerged; the measure is the level from the water's volume (N V0 at rest density,
+  torchmix.solids.measure.level_submerged_fraction) and the body's rest box placed by its
+  best rigid motion; bound 5 % (0.475 .. 0.525), averaged over the last 0.2 s of a 1 s
+  run (the heave is damped by the body's mass-proportional damping 10 1/s, which does
+  not move the equilibrium).
+- the same run: shape error (RMS distance to the best rigid placement of the rest shape
+  / size) below 2 % at every sample, no water particle inside the body's box (rest
+  frame, shrunk by a quarter spacing), the water's volume (fractions) unchanged.
+- two-phase tank (dfmm drift and exchange on): each liquid's volume drift below 1e-5
+  (relative), the solid rows' fractions exactly one-hot, no solid phase in fluid rows.
+- a scene with a solid alone == in a batch: bitwise (x, v, alpha, R), float32 and float64.
+- one step's float64 gradient (x, v, densities) against central differences
+  (torch.autograd.gradcheck, atol 1e-6, rtol 1e-4 on outputs scaled to 1), with fixed
+  pressure iteration counts and the elastic CG at tol 1e-13.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import torchmix as tm
+from torchmix import batch as tb
+from torchmix.scene import ElasticBody, SceneError
+from torchmix.solids.measure import inside_count, level_submerged_fraction, shape_error
+
+
+def _rows(sc):
+    rows = sc.solids[0].rows
+    fluid = np.setdiff1d(np.arange(sc.particle_count), rows)
+    return rows, fluid
+
+
+def test_floating_body_archimedes_shape_and_no_interpenetration():
+    """Reference: submerged fraction rho_b / rho_w = 0.5 within 5 %; shape error < 2 %;
+    no water inside the body; water volume exact. (CPU ~1 min.)"""
+    sp = 0.01
+    sc = tm.scenes.floating_body(spacing=sp, container=(0.4, 0.3), depth=0.15, drop=0.0,
+                                 damping=10.0)
+    rows, fluid = _rows(sc)
+    X = sc.initial_x[rows]
+    s = sc.initial_state(dtype=torch.float32)
+    water0 = float(s.alpha[:, 0].double().sum())
+    n = int(round(1.0 / sc.dt))
+    subs, shapes, inside = [], [], []
+    for i in range(n):
+        s = tm.step(s)
+        if i % 10 == 0 or i == n - 1:
+            x = s.x.double().numpy()
+            shapes.append(shape_error(X, x[rows]))
+            inside.append(inside_count(X, x[rows], x[fluid], 0.25 * sp))
+            if float(s.t) > 0.8:
+                subs.append(level_submerged_fraction(
+                    X, x[rows], sp, len(fluid) * sc.rest_volume, 0.4)[0])
+    sub = float(np.mean(subs))
+    assert abs(sub - 0.5) < 0.025, f"submerged fraction {sub:.4f}, want 0.5 within 5 %"
+    assert max(shapes) < 0.02, f"shape error {max(shapes):.2e}"
+    assert max(inside) == 0, f"{max(inside)} water particles inside the body"
+    assert float(s.alpha[:, 0].double().sum()) == water0
+    assert torch.equal(s.alpha[rows], torch.eye(2, dtype=s.dtype)[[1] * len(rows)])
+    assert s.R is not None and s.R.shape == (sc.capacity, 2, 2)
+
+
+def _tank(sp=0.02, **kw):
+    return tm.scenes.solid_tank(spacing=sp, Cm=0.01, Dm=1e-3, **kw)
+
+
+def test_solid_tank_phase_volume_drift_and_solid_fractions():
+    """Reference: per-liquid volume drift < 1e-5 relative with a solid present (dfmm
+    exchange on between the liquids, none with the solid); solid rows stay one-hot.
+    (CPU ~15 s.)"""
+    sc = _tank()
+    rows, fluid = _rows(sc)
+    s = sc.initial_state(dtype=torch.float64)
+    v0 = s.phase_volume()
+    for _ in range(120):
+        s = tm.step(s)
+    v1 = s.phase_volume()
+    drift = ((v1[:2] - v0[:2]).abs() / v0[:2]).max().item()
+    assert drift < 1e-5, f"liquid volume drift {drift:.2e}"
+    assert torch.equal(s.alpha[rows, 2], torch.ones(len(rows), dtype=s.dtype))
+    assert float(s.alpha[fluid, 2].abs().max()) == 0.0
+    # the liquids did exchange (the test would pass trivially otherwise)
+    a = s.alpha[fluid, :2]
+    assert float(((a > 1e-6) & (a < 1 - 1e-6)).any(1).double().mean()) > 0.01
+    assert s.info["elastic_iterations"] > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_solid_scene_alone_equals_batched(dtype):
+    """Reference: bitwise equality of a floating body, a solid tank and a fluid dam break
+    stepped alone and as one batch (each body solves its own CG). (CPU ~20 s.)"""
+    sp, dt = 0.02, 0.004
+    a = tm.scenes.floating_body(spacing=sp, container=(0.4, 0.3), depth=0.12, drop=0.0,
+                                dt=dt)
+    b = _tank(sp, dt=dt)
+    c = tm.scenes.dam_break(2, spacing=sp, container=(0.5, 0.4), column=(0.2, 0.2), dt=dt)
+    scs = [a, b, c]
+    bs = tb.BatchedScene.from_scenes(scs).initial_state(dtype=dtype)
+    alone = [sc.initial_state(dtype=dtype) for sc in scs]
+    for _ in range(12):
+        bs = tb.step(bs)
+        alone = [tm.step(st) for st in alone]
+    for k, (st, o) in enumerate(zip(alone, bs.split(), strict=True)):
+        for name in ("x", "v", "alpha", "accel"):
+            assert torch.equal(getattr(st, name), getattr(o, name)), (k, name)
+        if scs[k].solids:
+            assert torch.equal(st.R, o.R), k
+            assert st.info["elastic_iterations"] == o.info["elastic_iterations"]
+        else:
+            assert o.R is None and st.R is None
+    assert float((alone[0].R[_rows(a)[0]] - torch.eye(2, dtype=dtype)).abs().max()) > 0
+
+
+def test_step_gradient_with_solid_matches_finite_differences():
+    """Reference: torch.autograd.gradcheck of one float64 step (x, v, densities) of a
+    coarse floating body, the elastic pass included (its implicit adjoint), fixed
+    pressure iteration counts, elastic CG tol 1e-13. (CPU ~40 s.)"""
+    from test_autograd import gradcheck
+
+    from torchmix.engine import Params
+
+    sc = tm.scenes.floating_body(spacing=0.04, container=(0.32, 0.32), depth=0.12,
+                                 body=(0.12, 0.08), drop=0.0, dt=0.004, tol_density=0.0,
+                                 tol_divergence=0.0, min_iterations=1, max_iterations=2,
+                                 solid_tol=1e-13)
+    s = sc.initial_state(dtype=torch.float64)
+    with torch.no_grad():
+        s = tm.step(tm.step(s))
+    g = torch.Generator().manual_seed(0)
+    x = s.x + 0.05 * sc.spacing * torch.randn(s.x.shape, generator=g, dtype=torch.float64)
+    v = s.v + 0.05 * torch.randn(s.v.shape, generator=g, dtype=torch.float64)
+    rows = torch.as_tensor(sc.solids[0].rows)
+
+    def f(x, v, dens):
+        p = Params.make(dens, sc.Cm, sc.Dm, sc.viscosity, sc.gravity, x.device, x.dtype)
+        out, _ = tm.rollout(s.replace(x=x, v=v), 1, params=p)
+        return out.x[rows], out.v[rows], out.v
+
+    inputs = [t.detach().clone().requires_grad_() for t in
+              (x, v, torch.tensor(sc.densities, dtype=torch.float64))]
+    assert gradcheck(f, inputs, fast_mode=False)
+
+
+def test_solid_scene_validation():
+    """Bad solids get a SceneError naming the field."""
+    sc = tm.scenes.floating_body(spacing=0.02, container=(0.4, 0.3), depth=0.12, drop=0.0)
+    body = sc.solids[0]
+    with pytest.raises(SceneError, match="one-hot"):
+        alpha = sc.initial_alpha.copy()
+        alpha[body.rows[0]] = (0.5, 0.5)
+        sc.replace(initial_alpha=alpha)
+    with pytest.raises(SceneError, match="fluid rows hold"):
+        alpha = sc.initial_alpha.copy()
+        alpha[0] = (0.5, 0.5)
+        sc.replace(initial_alpha=alpha)
+    with pytest.raises(SceneError, match="ren2014"):
+        sc.replace(mixture="ren2014")
+    with pytest.raises(SceneError, match="rows must index"):
+        sc.replace(solids=(ElasticBody(rows=np.array([0, 10**6]), phase=1,
+                                       youngs_modulus=1e5, poisson_ratio=0.3),))
+    with pytest.raises(SceneError, match="poisson_ratio"):
+        ElasticBody(rows=np.arange(4), phase=1, youngs_modulus=1e5, poisson_ratio=0.5)
+    s = sc.initial_state()
+    with pytest.raises(tm.StateError, match="R must be"):
+        s.replace(R=None).validate()
