@@ -4,9 +4,12 @@ References and tolerances, in one place:
 - Archimedes (2D): a block of half the water's density floats with half its volume
   submerged; the measure is the level from the water's volume (N V0 at rest density,
   torchmix.solids.measure.level_submerged_fraction) and the body's rest box placed by its
-  best rigid motion; bound 5 % (0.475 .. 0.525), averaged over the last 0.2 s of a 1 s
-  run (the heave is damped by the body's mass-proportional damping 10 1/s, which does
-  not move the equilibrium).
+  best rigid motion; bound 5 % (0.475 .. 0.525), averaged over the last 0.4 s of a 1.6 s
+  run (the heave is damped by the body's mass-proportional damping 20 1/s, which does
+  not move the equilibrium). Measured 0.515 (float32, CPU). The free-surface particles'
+  measure (torchmix.solids.measure.submerged_fraction: the top particles + spacing / 2)
+  reads 0.45 on the same run: SPH packs the free-surface layer closer than the spacing
+  (docs/solids.md), so it is reported, not tested.
 - the same run: shape error (RMS distance to the best rigid placement of the rest shape
   / size) below 2 % at every sample, no water particle inside the body's box (rest
   frame, shrunk by a quarter spacing), the water's volume (fractions) unchanged.
@@ -38,15 +41,15 @@ def _rows(sc):
 
 def test_floating_body_archimedes_shape_and_no_interpenetration():
     """Reference: submerged fraction rho_b / rho_w = 0.5 within 5 %; shape error < 2 %;
-    no water inside the body; water volume exact. (CPU ~1 min.)"""
+    no water inside the body; water volume exact. (CPU ~50 s.)"""
     sp = 0.01
     sc = tm.scenes.floating_body(spacing=sp, container=(0.4, 0.3), depth=0.15, drop=0.0,
-                                 damping=10.0)
+                                 damping=20.0)
     rows, fluid = _rows(sc)
     X = sc.initial_x[rows]
     s = sc.initial_state(dtype=torch.float32)
     water0 = float(s.alpha[:, 0].double().sum())
-    n = int(round(1.0 / sc.dt))
+    n = int(round(1.6 / sc.dt))
     subs, shapes, inside = [], [], []
     for i in range(n):
         s = tm.step(s)
@@ -54,10 +57,11 @@ def test_floating_body_archimedes_shape_and_no_interpenetration():
             x = s.x.double().numpy()
             shapes.append(shape_error(X, x[rows]))
             inside.append(inside_count(X, x[rows], x[fluid], 0.25 * sp))
-            if float(s.t) > 0.8:
+            if float(s.t) > 1.2:
                 subs.append(level_submerged_fraction(
                     X, x[rows], sp, len(fluid) * sc.rest_volume, 0.4)[0])
     sub = float(np.mean(subs))
+    print(f"submerged fraction {sub:.4f}, shape error max {max(shapes):.2e}")
     assert abs(sub - 0.5) < 0.025, f"submerged fraction {sub:.4f}, want 0.5 within 5 %"
     assert max(shapes) < 0.02, f"shape error {max(shapes):.2e}"
     assert max(inside) == 0, f"{max(inside)} water particles inside the body"
@@ -145,6 +149,50 @@ def test_step_gradient_with_solid_matches_finite_differences():
     inputs = [t.detach().clone().requires_grad_() for t in
               (x, v, torch.tensor(sc.densities, dtype=torch.float64))]
     assert gradcheck(f, inputs, fast_mode=False)
+
+
+def test_simulator_solid_material_gradients_match_finite_differences():
+    """Reference: d loss / d (E, nu, solid density) of a 2-step float64 rollout through
+    tm.Simulator (its youngs_modulus, poisson_ratio, densities parameters) against
+    central differences (relative steps 1e-5), relative error below 1e-4 (elastic CG at
+    tol 1e-13, fixed pressure iteration counts). (CPU ~10 s.)"""
+    sc = tm.scenes.floating_body(spacing=0.04, container=(0.32, 0.32), depth=0.12,
+                                 body=(0.12, 0.08), drop=0.0, dt=0.004, tol_density=0.0,
+                                 tol_divergence=0.0, min_iterations=1, max_iterations=2,
+                                 youngs_modulus=2e4, solid_tol=1e-13)
+    s0 = sc.initial_state(dtype=torch.float64)
+    with torch.no_grad():
+        s0 = tm.step(tm.step(s0))
+    g = torch.Generator().manual_seed(1)
+    s0 = s0.replace(x=s0.x + 0.1 * sc.spacing * torch.randn(s0.x.shape, generator=g,
+                                                            dtype=torch.float64))
+    rows = torch.as_tensor(sc.solids[0].rows)
+    w = torch.randn(len(rows), 2, generator=g, dtype=torch.float64)
+    sim = tm.Simulator(sc)
+    assert sim.youngs_modulus.shape == (1,) and sim.poisson_ratio.shape == (1,)
+
+    def loss():
+        return (sim(s0, steps=2).v[rows] * w).sum()
+
+    L = loss()
+    L.backward()
+    for par, k in ((sim.youngs_modulus, 0), (sim.poisson_ratio, 0), (sim.densities, 1)):
+        grad = float(par.grad[k])
+        base = float(par.data[k])
+        e = 1e-5 * abs(base)
+        with torch.no_grad():
+            par.data[k] = base + e
+            lp = float(loss())
+            par.data[k] = base - e
+            lm = float(loss())
+            par.data[k] = base
+        fd = (lp - lm) / (2 * e)
+        assert abs(fd) > 0, "the loss must depend on the parameter"
+        assert abs(grad - fd) <= 1e-4 * abs(fd), (k, grad, fd)
+    with pytest.raises(ValueError, match="Poisson ratio"):
+        with torch.no_grad():
+            sim.poisson_ratio.data.fill_(0.6)
+            sim(s0)
 
 
 def test_solid_scene_validation():

@@ -229,7 +229,8 @@ class Simulator(torch.nn.Module):
     with its first density and have no effect), ``Cm`` [B] s, ``Dm`` [B] m^2/s,
     ``viscosity`` [B] (dimensionless), ``gravity`` [B, D] m/s^2 and
     ``kinematic_viscosity`` [B, K] m^2/s (where a scene has ``viscosity_model="morris"``,
-    else None). A loss
+    else None), ``youngs_modulus`` and ``poisson_ratio`` [S] of the scenes' elastic bodies
+    (scene order, then ``Scene.solids`` order; None without solids). A loss
     on the returned state backpropagates to them and to the input state.
     """
 
@@ -247,6 +248,10 @@ class Simulator(torch.nn.Module):
         self.kinematic_viscosity = None  # a parameter where a scene's model reads it
         if any(sc.viscosity_model == "morris" for sc in batch.scenes):
             self.kinematic_viscosity = torch.nn.Parameter(p.kinematic_viscosity.clone())
+        self.youngs_modulus = self.poisson_ratio = None  # [S]: all scenes' elastic bodies
+        if p.solid_materials is not None:
+            self.youngs_modulus = torch.nn.Parameter(p.solid_materials[:, 0].clone())
+            self.poisson_ratio = torch.nn.Parameter(p.solid_materials[:, 1].clone())
 
     def params(self, state: BatchedState) -> Params:
         """The parameters on the state's device and dtype (differentiable)."""
@@ -255,7 +260,10 @@ class Simulator(torch.nn.Module):
 
         g = torch.nn.functional.pad(cv(self.gravity), (0, 3 - self.batch.dim))
         nu = None if self.kinematic_viscosity is None else cv(self.kinematic_viscosity)
-        return Params(cv(self.densities), cv(self.Cm), cv(self.Dm), cv(self.viscosity), g, nu)
+        mat = (None if self.youngs_modulus is None
+               else cv(torch.stack([self.youngs_modulus, self.poisson_ratio], 1)))
+        return Params(cv(self.densities), cv(self.Cm), cv(self.Dm), cv(self.viscosity), g, nu,
+                      mat)
 
     def forward(self, state: BatchedState, steps: int = 1, *, checkpoint: bool = False,
                 pressure_gradient: str = "unrolled") -> BatchedState:

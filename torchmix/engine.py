@@ -98,7 +98,9 @@ class Params:
     ``Cm`` [B] s, ``Dm`` [B] m^2/s, ``viscosity`` [B] (dimensionless), ``gravity``
     [B, 3] m/s^2 (zero-padded to 3) and ``kinematic_viscosity`` [B, K] (or [K]) m^2/s,
     the phases' nu_k of the laminar viscosity (``Scene.viscosity_model="morris"``);
-    None: the scenes' own ``Scene.kinematic_viscosity``.
+    None: the scenes' own ``Scene.kinematic_viscosity``. ``solid_materials`` [S, 2]: the
+    elastic bodies' Young's modulus E [Pa] and Poisson ratio nu (the engine's bodies in
+    scene order, then ``Scene.solids`` order); None: the bodies' own.
     """
 
     densities: torch.Tensor
@@ -107,11 +109,12 @@ class Params:
     viscosity: torch.Tensor
     gravity: torch.Tensor
     kinematic_viscosity: torch.Tensor | None = None
+    solid_materials: torch.Tensor | None = None
 
     @staticmethod
     def make(densities: Any, Cm: Any, Dm: Any, viscosity: Any, gravity: Any,
              device: torch.device, dtype: torch.dtype,
-             kinematic_viscosity: Any = None) -> Params:
+             kinematic_viscosity: Any = None, solid_materials: Any = None) -> Params:
         """One scene's Params from numbers or tensors (tensors keep their history)."""
         def cv(val: Any) -> torch.Tensor:
             if isinstance(val, torch.Tensor):
@@ -121,13 +124,16 @@ class Params:
         g = cv(gravity).reshape(-1)
         g = torch.nn.functional.pad(g, (0, 3 - g.shape[0])).reshape(1, 3)
         nu = None if kinematic_viscosity is None else cv(kinematic_viscosity).reshape(-1)
+        mat = None if solid_materials is None else cv(solid_materials).reshape(-1, 2)
         return Params(cv(densities).reshape(-1).contiguous(), cv(Cm).reshape(1),
-                      cv(Dm).reshape(1), cv(viscosity).reshape(1), g.contiguous(), nu)
+                      cv(Dm).reshape(1), cv(viscosity).reshape(1), g.contiguous(), nu, mat)
 
     @staticmethod
     def from_scene(scene: Scene, device: torch.device, dtype: torch.dtype) -> Params:
+        mat = [(b.youngs_modulus, b.poisson_ratio) for b in scene.solids]
         return Params.make(scene.densities, scene.Cm, scene.Dm, scene.viscosity,
-                           scene.gravity, device, dtype, scene.phase_kinematic_viscosity)
+                           scene.gravity, device, dtype, scene.phase_kinematic_viscosity,
+                           mat if mat else None)
 
     @staticmethod
     def stack(params: Sequence[Params], phases: int) -> Params:
@@ -141,15 +147,17 @@ class Params:
 
         nus = [p.kinematic_viscosity for p in params]
         nu = None if any(n is None for n in nus) else torch.stack([pad(n) for n in nus])
+        mats = [p.solid_materials for p in params if p.solid_materials is not None]
+        mat = torch.cat(mats) if mats else None
         return Params(torch.stack([pad(p.densities) for p in params]),
                       torch.cat([p.Cm.reshape(-1) for p in params]),
                       torch.cat([p.Dm.reshape(-1) for p in params]),
                       torch.cat([p.viscosity.reshape(-1) for p in params]),
-                      torch.cat([p.gravity.reshape(-1, 3) for p in params]), nu)
+                      torch.cat([p.gravity.reshape(-1, 3) for p in params]), nu, mat)
 
     def tensors(self) -> tuple[torch.Tensor | None, ...]:
         return (self.densities, self.Cm, self.Dm, self.viscosity, self.gravity,
-                self.kinematic_viscosity)
+                self.kinematic_viscosity, self.solid_materials)
 
 
 @dataclass
@@ -477,15 +485,17 @@ class Engine:
         R_new = R.clone()
         eye3 = torch.eye(3, dtype=self.dtype, device=self.device)
         its = [0] * self.B
-        for b, phase, idx, solid in self.solid_bodies:
+        mat = tabs.get("solid_materials")
+        for k, (b, phase, idx, solid) in enumerate(self.solid_bodies):
             Rb = R.index_select(0, idx)
             if D == 2:
                 Rb = torch.nn.functional.pad(Rb, (0, 1, 0, 1)) + eye3 * torch.tensor(
                     [0.0, 0.0, 1.0], dtype=self.dtype, device=self.device)
             mass = (tabs["rho_k"][b, phase] * self.V0).expand(idx.shape[0]).contiguous()
             epsp = torch.zeros(idx.shape[0], 3, 3, dtype=self.dtype, device=self.device)
+            moduli = None if mat is None else (mat[k, 0], mat[k, 1])
             u, Rs = solid.implicit_velocity(x.index_select(0, idx), v_star.index_select(0, idx),
-                                            Rb.contiguous(), epsp, self.dt, mass)
+                                            Rb.contiguous(), epsp, self.dt, mass, moduli)
             its[b] += int(solid.last_solve.get("cg_iterations", 0))
             v_star = v_star.index_copy(0, idx, u)
             R_new = R_new.index_copy(0, idx, Rs[:, :D, :D])
@@ -536,10 +546,30 @@ class Engine:
         tabs = dict(rho_k=rho_k.contiguous(), Cm=p.Cm.contiguous(), Dm=p.Dm.contiguous(),
                     nu=nu.contiguous(), gravity=p.gravity.reshape(B, 3).contiguous(),
                     nu_k=nu_k.contiguous())
+        mat = p.solid_materials
+        if mat is not None and self.solid_bodies:
+            if tuple(mat.shape) != (len(self.solid_bodies), 2):
+                raise ValueError(
+                    f"Params.solid_materials must be [S, 2] = [{len(self.solid_bodies)}, 2] "
+                    f"(E [Pa], Poisson ratio per elastic body), got {tuple(mat.shape)}")
+            self._check_materials(mat)
+        solid_tabs = {} if mat is None or p is self.params0 else {"solid_materials": mat}
         if not any(v.requires_grad for v in tabs.values()):
             for k, v in tabs.items():
                 ops.cache_view(v, self.V if k == "gravity" else wp.dtype_from_torch(v.dtype))
+        tabs.update(solid_tabs)
         return tabs
+
+    @staticmethod
+    def _check_materials(mat: torch.Tensor) -> None:
+        """ValueError unless every E > 0 and -1 < nu < 0.5 (finite)."""
+        m = mat.detach()
+        if not bool(torch.isfinite(m).all()) or not bool((m[:, 0] > 0).all()):
+            raise ValueError("Params.solid_materials[:, 0] (Young's modulus E) must be "
+                             f"positive and finite [Pa], got {m[:, 0].tolist()}")
+        if not bool(((m[:, 1] > -1) & (m[:, 1] < 0.5)).all()):
+            raise ValueError("Params.solid_materials[:, 1] (Poisson ratio) must lie in "
+                             f"(-1, 0.5), got {m[:, 1].tolist()}")
 
     # -- launches, streams, graphs -----------------------------------------------------
     def _stream_scope(self):

@@ -93,7 +93,10 @@ class Simulator(torch.nn.Module):
 
     Parameters (``nn.Parameter``, float64): ``densities`` [K] kg/m^3, ``Cm`` [s],
     ``Dm`` [m^2/s], ``viscosity`` (dimensionless), ``gravity`` [D] m/s^2 and
-    ``kinematic_viscosity`` [K] m^2/s (with ``viscosity_model="morris"``, else None). Changing
+    ``kinematic_viscosity`` [K] m^2/s (with ``viscosity_model="morris"``, else None), and
+    with elastic solids ``youngs_modulus`` [S] Pa and ``poisson_ratio`` [S] of the
+    scene's bodies (``Scene.solids`` order; else None; a solid's density is its phase's
+    entry of ``densities``). Changing
     them (e.g. ``sim.Cm.data.fill_(0.01)``) changes the physics of the next call, and
     a loss on the returned state backpropagates to them (and to the input state).
 
@@ -116,11 +119,19 @@ class Simulator(torch.nn.Module):
         if scene.viscosity_model == "morris":
             self.kinematic_viscosity = torch.nn.Parameter(
                 torch.tensor(scene.phase_kinematic_viscosity, dtype=f))
+        self.youngs_modulus = self.poisson_ratio = None  # parameters where solids exist
+        if scene.solids:
+            self.youngs_modulus = torch.nn.Parameter(
+                torch.tensor([b.youngs_modulus for b in scene.solids], dtype=f))
+            self.poisson_ratio = torch.nn.Parameter(
+                torch.tensor([b.poisson_ratio for b in scene.solids], dtype=f))
 
     def params(self, state: State) -> Params:
         """The parameters on the state's device and dtype (differentiable)."""
+        mat = (None if self.youngs_modulus is None
+               else torch.stack([self.youngs_modulus, self.poisson_ratio], 1))
         return Params.make(self.densities, self.Cm, self.Dm, self.viscosity, self.gravity,
-                           state.device, state.dtype, self.kinematic_viscosity)
+                           state.device, state.dtype, self.kinematic_viscosity, mat)
 
     def initial_state(self, device: Any = "cpu", dtype: Any = None) -> State:
         return self.scene.initial_state(device=device, dtype=dtype)

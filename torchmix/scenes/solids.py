@@ -76,8 +76,8 @@ def floating_body(
 
     ``container``: the closed tank's inner size (default 0.6 x 0.4 m in 2D, 0.4 x 0.4 x
     0.4 m in 3D), ``depth``: the water's depth [m], ``body``: the block's size [m]
-    (default 0.12 x 0.08 (x 0.12)), centred in x (and z), its lower face ``drop`` [m]
-    above the water's surface. Phases: 0 water, 1 the body (``densities`` =
+    (default 0.12 x 0.08 in 2D, 0.12 x 0.12 x 0.08 in 3D; the last axis is up), centred,
+    its lower face ``drop`` [m] above the water's surface. Phases: 0 water, 1 the body (``densities`` =
     (water_density, body_density)). At equilibrium the block floats with the fraction
     ``body_density / water_density`` of its volume submerged (Archimedes). Extra
     keyword arguments go to :class:`Scene` (``hourglass``, ``damping`` and ``solid_tol``
@@ -88,7 +88,7 @@ def floating_body(
     if container is None:
         container = (0.6, 0.4) if dim == 2 else (0.4, 0.4, 0.4)
     if body is None:
-        body = (0.12, 0.08) if dim == 2 else (0.12, 0.08, 0.12)
+        body = (0.12, 0.08) if dim == 2 else (0.12, 0.12, 0.08)
     container, body = np.asarray(container, np.float64), np.asarray(body, np.float64)
     if container.shape != (dim,) or body.shape != (dim,):
         raise SceneError(f"container and body need {dim} components for dim={dim}")
@@ -126,8 +126,8 @@ def solid_tank(
 ) -> Scene:
     """An elastic block in a two-phase tank: liquid layers of ``layers`` [m] thickness
     (bottom first) and ``densities`` (heavy below by default), the block (``body`` [m],
-    default 0.1 x 0.06 (x 0.1), centred) released on the top layer's surface. Its
-    density between the two sinks it through the light liquid onto the heavy one, where
+    default 0.1 x 0.06, 3D 0.1 x 0.1 x 0.06, centred) released on the top layer's
+    surface. Its density between the two sinks it through the light liquid onto the heavy one, where
     it floats across the interface (with the defaults half in each: 1250 = (1500 +
     1000) / 2). Phases: the liquids 0..K-1 in ``densities`` order, the body K. The
     liquids run the scene's mixture model (``mixture``, default "dfmm": drift and phase
@@ -137,7 +137,7 @@ def solid_tank(
     if container is None:
         container = (0.5, 0.4) if dim == 2 else (0.4, 0.4, 0.4)
     if body is None:
-        body = (0.1, 0.06) if dim == 2 else (0.1, 0.06, 0.1)
+        body = (0.1, 0.06) if dim == 2 else (0.1, 0.1, 0.06)
     container, body = np.asarray(container, np.float64), np.asarray(body, np.float64)
     if len(layers) != len(densities) or not layers:
         raise SceneError("layers and densities need one entry per liquid")

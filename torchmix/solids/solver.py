@@ -395,25 +395,27 @@ class ElasticSolid:
             rz = rz_new
         return x, its, res / max(scale, 1e-300)
 
-    def _elastic_force(self, x3, R0, epsp):
+    def _elastic_force(self, x3, R0, epsp, mat=None):
         """Steps 1-2 at positions x3 [N, 3]: (R, R L, strain [N, 3, 3], f(x) [N, 3])
-        (f the elastic force [N] plus the zero-energy-mode force)."""
+        (f the elastic force [N] plus the zero-energy-mode force); ``mat`` = (mu, lam,
+        hourglass stiffness) [N] overrides the solid's own."""
         n, ns = self.n, self.ns
+        mu, lam, stiff = (self.mu, self.lam, self.hg_stiffness) if mat is None else mat
         F = ops.launch(ns.deformation, n,
                        [x3, *self._geo(), self.L, self.h, self.sigma, self.dim],
                        [self._new_m()])[0]
         R, RL = ops.launch(ns.rotation, n, [F, R0, self.L, self.dim],
                            [self._new_m(), self._new_m()])
         strain, P = ops.launch(ns.stress, n,
-                               [x3, *self._geo(), R, RL, self.mu, self.lam, epsp, self.h,
+                               [x3, *self._geo(), R, RL, mu, lam, epsp, self.h,
                                 self.sigma], [self._new_m(), self._new_m()])
         f = ops.launch(ns.force, n, [*self._geo(), RL, P, self.h, self.sigma],
                        [self._new_v()])[0]
         if self.hourglass > 0.0:
-            f = f + self._hg_force(x3, self.X3, self.vol, self.L, self.hg_stiffness)
+            f = f + self._hg_force(x3, self.X3, self.vol, self.L, stiff)
         return R, RL, strain, f
 
-    def implicit_velocity(self, x3, w3, R0, epsp, dt: float, mass=None):
+    def implicit_velocity(self, x3, w3, R0, epsp, dt: float, mass=None, moduli=None):
         """The coupled engine's elastic pass: v' [N, 3] [m/s] of
 
             (M (1 + c dt) - dt^2 K) v' = M w + dt f(x)
@@ -421,15 +423,21 @@ class ElasticSolid:
         with w3 [N, 3] the velocity predicted by every other non-pressure force (gravity,
         viscosity: ``v + dt a_ext``), x3 [N, 3] [m] the positions, R0 / epsp [N, 3, 3] the
         previous rotations (3D warm start) and plastic strain; ``mass`` [N] [kg] overrides
-        the solid's masses (a differentiable tensor from the scene's densities). No fixed
+        the solid's masses (a differentiable tensor from the scene's densities),
+        ``moduli`` = (E [Pa], nu) 0-dim tensors its material (differentiable). No fixed
         particles. Returns (v', R [N, 3, 3]); differentiable like :meth:`step`."""
-        R, RL, _, f = self._elastic_force(x3, R0, epsp)
+        mat = None
+        if moduli is not None:
+            E = moduli[0].to(self.dtype).expand(self.n)
+            mu, lam = lame(E, moduli[1].to(self.dtype).expand(self.n))
+            mat = (mu.contiguous(), lam.contiguous(), (self.hourglass * E).contiguous())
+        R, RL, _, f = self._elastic_force(x3, R0, epsp, mat)
+        mu, lam, stiff = (self.mu, self.lam, self.hg_stiffness) if mat is None else mat
         m_t = self.mass if mass is None else mass
         m = m_t[:, None]
         dt_t = torch.full((1,), float(dt), dtype=self.dtype, device=self.device)
         b = m * w3 + dt * f
-        theta = (self.X3, self.vol, RL, self.mu, self.lam, dt_t, m_t, self.L,
-                 self.hg_stiffness)
+        theta = (self.X3, self.vol, RL, mu, lam, dt_t, m_t, self.L, stiff)
         guess = (w3 + dt * (f / m)).detach()
         return _Solve.apply(self, guess, b, *theta), R
 
