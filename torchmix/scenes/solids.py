@@ -77,9 +77,10 @@ def floating_body(
     ``container``: the closed tank's inner size (default 0.6 x 0.4 m in 2D, 0.4 x 0.4 x
     0.4 m in 3D), ``depth``: the water's depth [m], ``body``: the block's size [m]
     (default 0.12 x 0.08 in 2D, 0.12 x 0.12 x 0.08 in 3D; the last axis is up), centred,
-    its lower face ``drop`` [m] above the water's surface. Phases: 0 water, 1 the body (``densities`` =
-    (water_density, body_density)). At equilibrium the block floats with the fraction
-    ``body_density / water_density`` of its volume submerged (Archimedes). Extra
+    its lower face ``drop`` [m] above the water's surface. Phases: 0 water, 1 the body
+    (``densities`` = (water_density, body_density)). At equilibrium the block floats
+    with the fraction ``body_density / water_density`` of its volume submerged
+    (Archimedes). Extra
     keyword arguments go to :class:`Scene` (``hourglass``, ``damping`` and ``solid_tol``
     (its ``tol``) to the :class:`ElasticBody`).
     """
