@@ -70,6 +70,28 @@ def test_floating_body_archimedes_shape_and_no_interpenetration():
     assert s.R is not None and s.R.shape == (sc.capacity, 2, 2)
 
 
+def test_floating_body_3d_smoke():
+    """3D (the quaternion rotation warm-started from State.R): a coarse block dropped
+    onto water for 40 steps keeps its shape within 1 % with no water inside it, R stays
+    a rotation. Not an Archimedes check (4 particles of body height: docs/solids.md).
+    (CPU ~15 s.)"""
+    sp = 0.02
+    sc = tm.scenes.floating_body(dim=3, spacing=sp, container=(0.24, 0.24, 0.3), depth=0.12,
+                                 drop=0.02)
+    rows, fluid = _rows(sc)
+    X = sc.initial_x[rows]
+    s = sc.initial_state(dtype=torch.float32)
+    for _ in range(40):
+        s = tm.step(s)
+    x = s.x.double().numpy()
+    assert float(s.v[rows, 2].mean()) < -0.1  # it is falling / entering the water
+    assert shape_error(X, x[rows]) < 0.01
+    assert inside_count(X, x[rows], x[fluid], 0.25 * sp) == 0
+    R = s.R[rows].double()
+    eye = torch.eye(3, dtype=torch.float64).expand_as(R)
+    assert float((R @ R.transpose(1, 2) - eye).abs().max()) < 1e-5
+
+
 def _tank(sp=0.02, **kw):
     return tm.scenes.solid_tank(spacing=sp, Cm=0.01, Dm=1e-3, **kw)
 
