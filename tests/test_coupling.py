@@ -29,7 +29,7 @@ import torch
 
 import torchmix as tm
 from torchmix import batch as tb
-from torchmix.scene import ElasticBody, SceneError
+from torchmix.scene import Boundary, ElasticBody, SceneError
 from torchmix.solids.measure import inside_count, level_submerged_fraction, shape_error
 
 
@@ -234,6 +234,11 @@ def test_solid_scene_validation():
     with pytest.raises(SceneError, match="rows must index"):
         sc.replace(solids=(ElasticBody(rows=np.array([0, 10**6]), phase=1,
                                        youngs_modulus=1e5, poisson_ratio=0.3),))
+    floor = sc.boundary.x[:, 1] < 0.0  # the floor only: walls may not close a periodic axis
+    walls = Boundary(x=sc.boundary.x[floor], volume=sc.boundary.volume[floor],
+                     velocity=sc.boundary.velocity[floor])
+    with pytest.raises(SceneError, match="not supported in periodic scenes"):
+        sc.replace(periodic=(True, False), boundary=walls)
     with pytest.raises(SceneError, match="poisson_ratio"):
         ElasticBody(rows=np.arange(4), phase=1, youngs_modulus=1e5, poisson_ratio=0.5)
     s = sc.initial_state()
