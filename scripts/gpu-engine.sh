@@ -9,7 +9,9 @@
 # the kernels' time per step, old and new), compare (tests/make_engine_reference.py's cases run by
 # the code before the engine and by this code on the GPU: bitwise?), bench
 # (python -m torchmix.bench: 2D 10k, 3D 100k, --paper), batch (scripts/bench_batch.py on
-# mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories), envs
+# mix2d draws), gen (the generator's defaults on GEN_N mix2d trajectories, GEN_CODES), host
+# (scripts/host-profile.py: host vs GPU time, cost per iteration), lb (LagrangeBench's seven
+# recipes, one short trajectory each), envs
 # (scripts/bench_envs.py, if present). Every timed section runs the old code and this code
 # back to back on the same GPU.
 # Environment: OUT (default out/gpu-engine), OLD (a tree of the code before the engine,
@@ -55,7 +57,8 @@ sec_tests() {
     step 150 env TORCHMIX_GRAPHS=$mode TORCHMIX_TEST_DEVICE=cuda $PY -m pytest -q \
       -p no:cacheprovider -m "not cuda" -rf \
       tests/test_engine.py tests/test_solver.py tests/test_batch.py tests/test_warm_start.py \
-      tests/test_emitters.py tests/test_bodies.py tests/test_pressure_solvers.py
+      tests/test_emitters.py tests/test_bodies.py tests/test_pressure_solvers.py \
+      $(ls tests/test_coupling.py tests/test_implicit_viscosity.py 2>/dev/null)
   done
 }
 
@@ -80,8 +83,19 @@ sec_profile() {  # where the GPU time of a step goes (PROFILE_CODES, default "ol
   done
 }
 
+sec_host() {  # host vs GPU time per step and the cost of one pressure iteration (new code)
+  local mode
+  for mode in ${HOST_MODES:-auto step}; do
+    step 90 in_code new env TORCHMIX_GRAPHS=$mode $PY scripts/host-profile.py --device "$DEVICE" \
+      --n 10000 --top 15 --sweep 2 5 10 20
+  done
+  step 120 in_code new $PY scripts/host-profile.py --device "$DEVICE" --paper dfsph --warmup 5 \
+    --steps 20 --top 15 --sweep 2 5 10
+}
+
 sec_compare() {
-  local ref=${OLDREF:-$OUT/old-cuda.pt}  # OLDREF: a reference made earlier on this GPU kind
+  # (the reference in /tmp: at most 8 files come back from $OUT)
+  local ref=${OLDREF:-/tmp/old-cuda.pt}  # OLDREF: a reference made earlier on this GPU kind
   [ -f "$ref" ] || step 90 in_code old $PY "$ROOT/tests/make_engine_reference.py" "$ref" cuda
   step 90 in_code new $PY scripts/compare-engine.py "$ref" cuda
   step 90 in_code new env TORCHMIX_GRAPHS=step $PY scripts/compare-engine.py "$ref" cuda
@@ -99,6 +113,8 @@ sec_bench() {
     step 90 in_code new env TORCHMIX_GRAPHS=step $PY -m torchmix.bench --device "$DEVICE" \
       --dims 2 3 --sizes 10000 100000 --warmup 30 --steps 100
   fi
+  echo "## new: the engine's buffers per particle, 3D 1M (--memory)"
+  step 40 in_code new $PY -m torchmix.bench --device "$DEVICE" --memory --dims 3 --sizes 1000000
   for code in old new; do
     echo "## $code: --paper"
     step 100 in_code $code $PY -m torchmix.bench --device "$DEVICE" --dims 2 --sizes 1000 --paper \
@@ -117,13 +133,23 @@ sec_batch() {
 
 sec_gen() {
   local code
-  for code in old new; do
+  for code in ${GEN_CODES:-old new}; do
     echo "## $code"
     rm -rf "/tmp/gen-$code"
     step 240 in_code $code $PY -m datagen mix2d --out "/tmp/gen-$code" --device "$DEVICE" --no-previews \
       --set splits.train=${GEN_N:-96} --set splits.valid=4 --set splits.test=4
     du -sh "/tmp/gen-$code" 2>/dev/null | tail -1
     rm -rf "/tmp/gen-$code"
+  done
+}
+
+sec_lb() {  # LagrangeBench's seven recipes: one short trajectory each (frames 11, no warm-up)
+  local r
+  for r in tgv2d rpf2d ldc2d dam2d tgv3d rpf3d ldc3d; do
+    rm -rf "/tmp/lb-$r"
+    step 60 in_code new $PY -m datagen "$r" --out "/tmp/lb-$r" --device "$DEVICE" --no-previews \
+      --set splits.train=1 --set splits.valid=0 --set splits.test=0 --set simulation.frames=11 \
+      --set simulation.warmup_steps=0
   done
 }
 
