@@ -96,15 +96,44 @@ def test_dam_break_front_speed_within_5_percent(solver):
 
 # -- (c) Rayleigh-Taylor -----------------------------------------------------------------
 def test_rayleigh_taylor_viscous_growth_within_15_percent():
-    """Spacing 0.04 m: the interface mode grows through the fit window; with the Morris
-    viscosity nu = 2e-3 its rate is within 15 % of viscous linear theory (issue 16's
-    tolerance; measured -3.8 % since Morris et al.'s regulariser 0.0025 h^2 replaced 0.01
-    h^2, -47 % before), and below the theory without viscosity (measured 22 % slow
-    inviscid: see the report)."""
-    inv = V.rayleigh_taylor(0.04, 0.0)
-    visc = V.rayleigh_taylor(0.04, 2e-3)
-    assert abs(visc["rel"]) < V.TOL_RT
-    assert 0 < inv["rate"] < inv["theory"]
+    """Spacing 0.04 and 0.02 m, the periodic case with the hydrostatic reference
+    (``rt_scene``): with the Morris viscosity nu = 2e-3 the A sinh(n t) growth rate in
+    10-30 mm is within 15 % of viscous linear theory (issue 16's tolerance; measured
+    -9.2 % / -8.2 %, at the default tol_density 1e-3; at 1e-5 it is -70 %: the rows
+    stall at half a row spacing, see docs/validation/findings.md). The earlier closed
+    square box with the full hydrostatic pressure in the solve misses it (0.02 m: eta_1
+    never crosses 10-30 mm, rate nan: the lattice's elasticity, findings.md)."""
+    for sp in (0.04, 0.02):
+        r = V.rayleigh_taylor(sp, 2e-3)
+        assert abs(r["rel"]) < V.TOL_RT, (sp, r["rel"])
+    before = V.rayleigh_taylor(0.02, 2e-3, layout="closed")
+    assert not before["rate"] > (1 - V.TOL_RT) * before["theory"]
+
+
+def test_rayleigh_taylor_lattice_elasticity():
+    """Why the reference is needed: equal densities (Atwood 0, no buoyancy), the
+    interface mode seeded at 0.05 m/s on the hexagonal lattice at 0.04 m. With the
+    full hydrostatic pressure in the solve the mode oscillates back (the lattice is an
+    elastic solid, shear modulus about 0.03 p: measured eta_1 back through 0 before
+    0.45 s, the same at 0.02 and 0.01 m); with the hydrostatic pressure moved into the
+    body force (``HydrostaticReference``) it keeps moving (no restoring force: eta_1
+    at 0.3 s stays above 70 % of w0 t)."""
+    import math
+
+    import numpy as np
+
+    from torchmix.validate import _rt_run, rt_scene
+
+    out = {}
+    for ref in (0.0, 1.0):
+        sc, L, y0 = rt_scene(0.04, 0.0, atwood=0.0, reference=ref)
+        t, eta = _rt_run(sc, L, y0, 0.05, 0.45, math.inf)
+        out[ref] = (t, eta)
+    t, eta = out[0.0]
+    assert eta.max() > 0 and (eta[t > 0.1] < 0).any()  # held and sent back
+    t, eta = out[1.0]
+    i = int(np.argmin(abs(t - 0.3)))
+    assert eta[i] > 0.7 * 0.05 * t[i]
 
 
 def test_cli_writes_a_report(tmp_path):
@@ -120,3 +149,32 @@ def test_cli_writes_a_report(tmp_path):
     assert text.index("Hydrostatic column") < text.index("earlier Poiseuille run")
     assert (tmp_path / "sections" / "hydrostatic.md").exists()
     assert (tmp_path / "hydrostatic.png").stat().st_size > 1000
+
+
+def test_hydrostatic_reference_balances_a_column():
+    """``Scene(hydrostatic_reference=...)`` with fraction 1 and the column's own
+    density: the body force cancels gravity, so a column at rest on the hexagonal
+    lattice stays at rest (one step: |v| < 1e-5 m/s, float32 round-off, where gravity
+    alone gives g dt, about 0.05 m/s); fraction 0.5 leaves half the weight to the solve
+    (the first step's velocity is that of the same column under half gravity, within
+    1e-6 m/s). Bad parameters are refused."""
+    import numpy as np
+    import torch
+
+    from torchmix import HydrostaticReference, SceneError, scenes, step
+
+    sc = scenes.hydrostatic_block(spacing=0.04, packing="hexagonal")
+    full = sc.replace(hydrostatic_reference=HydrostaticReference(1, 0.2, (1000.0, 1000.0),
+                                                                 0.08, 1.0))
+    st = step(full.initial_state())
+    assert float(st.v.abs().max()) < 1e-5  # float32 round-off of g - g
+    half = sc.replace(hydrostatic_reference=HydrostaticReference(1, 0.2, (1000.0, 1000.0),
+                                                                 0.08, 0.5))
+    ref = sc.replace(gravity=(0.0, -9.81 / 2))
+    a, b = step(half.initial_state()), step(ref.initial_state())
+    assert torch.allclose(a.v, b.v, atol=1e-6)
+    for bad in (dict(fraction=1.5), dict(width=0.0), dict(densities=(1000.0,))):
+        kw = dict(axis=1, at=0.2, densities=(1000.0, 2000.0), width=0.08, fraction=1.0)
+        kw.update(bad)
+        with np.testing.assert_raises(SceneError):
+            HydrostaticReference(**kw)
