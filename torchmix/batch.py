@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .engine import BatchError, Engine, Frame, Params, check_batchable, engine_for, step_frame
-from .scene import Scene
+from .scene import LAMINAR_MODELS, Scene
 from .state import State, require_state
 
 __all__ = ["BatchedScene", "BatchedState", "BatchError", "Simulator", "step", "rollout"]
@@ -212,8 +212,8 @@ class Simulator(torch.nn.Module):
     kg/m^3 (K the batch's largest phase count; a scene's missing phases are padded
     with its first density and have no effect), ``Cm`` [B] s, ``Dm`` [B] m^2/s,
     ``viscosity`` [B] (dimensionless), ``gravity`` [B, D] m/s^2 and
-    ``kinematic_viscosity`` [B, K] m^2/s (where a scene has ``viscosity_model="morris"``,
-    else None). A loss
+    ``kinematic_viscosity`` [B, K] m^2/s (where a scene has ``viscosity_model="morris"``
+    or ``"weiler2018"``, else None). A loss
     on the returned state backpropagates to them and to the input state.
     """
 
@@ -229,7 +229,7 @@ class Simulator(torch.nn.Module):
         self.viscosity = torch.nn.Parameter(p.viscosity.clone())
         self.gravity = torch.nn.Parameter(p.gravity[:, : batch.dim].clone())
         self.kinematic_viscosity = None  # a parameter where a scene's model reads it
-        if any(sc.viscosity_model == "morris" for sc in batch.scenes):
+        if any(sc.viscosity_model in LAMINAR_MODELS for sc in batch.scenes):
             self.kinematic_viscosity = torch.nn.Parameter(p.kinematic_viscosity.clone())
 
     def params(self, state: BatchedState) -> Params:

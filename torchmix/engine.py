@@ -56,7 +56,8 @@ from .kernels import forces as k_forces
 from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import solve as k_solve
-from .scene import VISCOSITY_MODELS, WALL_PRESSURES, Scene, check_memory, cubic_spline_sigma
+from .kernels import viscosity as k_visc
+from .scene import IMPLICIT_OPERATORS, LAMINAR_MODELS, VISCOSITY_MODELS, WALL_PRESSURES, Scene, check_memory, cubic_spline_sigma
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
            "STEP_GRAPHS",
@@ -71,6 +72,9 @@ __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GR
 _GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
 USE_GRAPHS: bool = _GRAPHS_ENV != "0"
 STEP_GRAPHS: bool = _GRAPHS_ENV == "step"
+
+SOLVE_ROWS = {"divergence": 0, "density": 1, "viscosity": 2}
+"""The row of each iterative solve's statistics in the step's report (``stats``)."""
 
 BATCH_SHARED = ("dim", "spacing", "support_factor", "dt", "warm_start", "solver")
 """Scene fields every scene of one engine shares (the step's structure and kernels'
@@ -317,12 +321,13 @@ class Engine:
                     dtype=torch.int32)
         self.buffer("bcount", N, dtype=torch.int32)
         # the step's report, read by the host once per step (_check): the health counters
-        # [B * HEALTH_SIZE] int32 and, per solve (0 divergence, 1 density), its
-        # iterations, final error and 1 if not finite [2, 3, B] float64, in one buffer
+        # [B * HEALTH_SIZE] int32 and, per solve (0 divergence, 1 density, 2 the implicit
+        # viscosity), its iterations, final error and 1 if not finite [3, 3, B] float64,
+        # in one buffer
         self._hp = -(-B * k_nbr.HEALTH_SIZE // 2)  # float64 slots of the counters
-        report = self.buffer("report", self._hp + 6 * B, dtype=torch.float64)
+        report = self.buffer("report", self._hp + 9 * B, dtype=torch.float64)
         self._register("health", report[: self._hp].view(torch.int32)[: B * k_nbr.HEALTH_SIZE])
-        self._register("stats", report[self._hp:].view(2, 3, B))
+        self._register("stats", report[self._hp:].view(3, 3, B))
         self._report_host = (torch.empty(report.shape, dtype=torch.float64, pin_memory=True)
                              if device.type == "cuda" else report)
         self.buffer("guard", 1, dtype=torch.int32)
@@ -358,11 +363,30 @@ class Engine:
         self.table("mix", flags[:, 1], torch.int32)
         self.params0 = Params.stack([Params.from_scene(sc, device, dtype) for sc in scenes], K)
         self._nu_scale = [sc.h * float(sc.sound_speed) for sc in scenes]
-        # viscosity model per scene (0 artificial, 1 laminar); the rows' dynamic
-        # viscosity mu [N] is computed only when a scene uses the laminar model
+        # viscosity model per scene (0 artificial, 1 laminar, 2 implicit laminar); the
+        # rows' dynamic viscosity mu [N] is computed only when a scene uses a laminar model
         self.table("visc_model", [VISCOSITY_MODELS.index(sc.viscosity_model)
                                   for sc in scenes], torch.int32)
-        self.laminar = any(sc.viscosity_model == "morris" for sc in scenes)
+        self.laminar = any(sc.viscosity_model in LAMINAR_MODELS for sc in scenes)
+        # the implicit viscosity (Weiler et al. 2018, kernels/viscosity.py): per scene on
+        # or off (off: the solve is the identity there), its stopping rule (the error is
+        # the squared relative residual) and the conjugate gradient's vectors
+        self.implicit = any(sc.viscosity_model == "weiler2018" for sc in scenes)
+        if self.implicit:
+            self.kv = pick(k_visc)
+            self.table("implicit", [int(sc.viscosity_model == "weiler2018") for sc in scenes],
+                       torch.int32)
+            self.table("visc_op", [IMPLICIT_OPERATORS.index(sc.implicit_operator)
+                                   for sc in scenes], torch.int32)
+            self.table("visc_tol", [sc.tol_viscosity ** 2 for sc in scenes], torch.float64)
+            self.table("visc_min", np.zeros(B), torch.int32)
+            self.table("visc_max", [sc.max_iterations_viscosity for sc in scenes],
+                       torch.int32)
+            for name in ("v_visc", "cg_r", "cg_z", "cg_p", "cg_ap"):
+                self.buffer(name, N, 3)
+            self.buffer("cg_pinv", N, 3, 3)
+            for name in ("cg_rz", "cg_rz_new", "cg_pap", "cg_bb"):
+                self.buffer(name, B, dtype=torch.float64)
         # the walls' pressure per scene (Scene.wall_pressure: 0 akinci, 1 mirror, 2
         # hydrostatic); a batch of akinci scenes only runs the kernels of before
         walls = [WALL_PRESSURES.index(sc.wall_pressure) for sc in scenes]
@@ -429,6 +453,9 @@ class Engine:
         else:
             self.err_stride = rows
         self.buffer("err_rows", B * self.err_stride, dtype=torch.float64)
+        if self.implicit:  # the conjugate gradient's dot products, row by row
+            self.buffer("cg_rows", B * self.err_stride, dtype=torch.float64)
+            self.buffer("cg_rows2", B * self.err_stride, dtype=torch.float64)
         self.buffer("err_sum", B, dtype=torch.float64)
         self.buffer("counts", B, dtype=torch.float64)  # active rows per scene (_set_rows)
         self.buffer("kappa_prev", N)  # a warm start's input on the fast path
@@ -468,7 +495,7 @@ class Engine:
             view = wp.vec3
         elif tensor.dtype == self.dtype and tensor.dim() == 2 and tensor.shape[1] == 3:
             view = self.V  # positions, velocities, per-scene vectors
-        elif tensor.dtype == self.dtype and tensor.dim() == 3 and name == "tau":
+        elif tensor.dtype == self.dtype and tensor.dim() == 3 and name in ("tau", "cg_pinv"):
             view = self.km.M
         else:
             view = wp.dtype_from_torch(tensor.dtype)
@@ -587,7 +614,7 @@ class Engine:
         recording replays the counts of ``c.iterations[key]`` when it has them.
         """
         t = self._t
-        stats = t["stats"][0 if key == "divergence" else 1]
+        stats = t["stats"][SOLVE_ROWS[key]]
         fixed = c.iterations.get(key)
         if fixed is not None:  # replay: exactly these counts (tol -1: never met early)
             counts = torch.as_tensor(fixed, dtype=torch.int32, device=self.device)
@@ -734,7 +761,7 @@ class Engine:
             torch.cuda.current_stream(self.device).synchronize()
         rep = rep.numpy()
         hv = rep[: self._hp].view(np.int32)[: self.B * HS].reshape(self.B, HS)
-        st = rep[self._hp:].reshape(2, 3, self.B)
+        st = rep[self._hp:].reshape(3, 3, self.B)
         bad_solve = st[:, 2].any(0)
         if not hv.any() and not bad_solve.any():
             return st
@@ -755,7 +782,9 @@ class Engine:
                 m.append(f"neighbour lists overflowed for {over} particles; raise "
                          f"Scene.{which} (now {getattr(sc, which)})")
             if not m and bad_solve[b]:
-                m.append("the pressure solve produced non-finite values; reduce Scene.dt")
+                which = ("the implicit viscosity's solve" if st[2, 2, b]
+                         and not st[:2, 2, b].any() else "the pressure solve")
+                m.append(f"{which} produced non-finite values; reduce Scene.dt")
             if not m and row[k_nbr.HEALTH_OUT_NONFINITE]:
                 m.append(f"this step made {row[k_nbr.HEALTH_OUT_NONFINITE]} positions "
                          "non-finite: the simulation blew up; reduce Scene.dt")
@@ -804,6 +833,12 @@ class Engine:
         counts of each solve, filled in (or replayed where present).
         """
         grad = self.recording(frame, params)
+        if grad and self.implicit:
+            raise ValueError(
+                'viscosity_model="weiler2018": gradients are not supported through the '
+                "implicit viscosity (its conjugate-gradient solve) yet; step without "
+                "recording (torch.no_grad(), or no input that requires grad), or use "
+                'viscosity_model="morris" (explicit, differentiable) for gradients')
         self._set_rows(tuple(frame.active))
         c = _Step(self, grad, pressure_gradient, iterations)
         tabs = (self._tables0 if params is None or params is self.params0
@@ -922,6 +957,8 @@ class Engine:
         ], [c.new("v_star")])
         if self.wall_lift:  # the walls' hydrostatic pressure (Scene.wall_pressure)
             (v_star,) = c.op(self.kp.wall_lift, [gamma, lift, dt, v_star], [c.new("v_star")])
+        if self.implicit:  # the implicit viscosity (Weiler et al. 2018): (I - dt L) v = v*
+            v_star = self._implicit_viscosity(c, g, v_star, vbv, mu)
         # 5. pressure
         v_new, kappa_out = self.pressure.density(c, g, v_star, warm)
         # 6. advect
@@ -934,6 +971,69 @@ class Engine:
         c.op(self.kd.check_positions, [x_new, t["sid"], c.live, t["lo"], t["hi"]],
              [t["health"]])
         return x_new, v_new, accel_new, alpha_new, kappa_out
+
+    def _scene_sums(self, rows: torch.Tensor, out: torch.Tensor) -> None:
+        """out[b] = scene b's rows of ``rows`` [B * err_stride] summed in the solves'
+        fixed order (kernels/solve.py): the same alone and in a batch."""
+        t = self._t
+        if self.tiled:
+            self.control(k_solve.sum_tiles, (self.B, self.err_blocks),
+                         [self.err_stride, self.err_pstride, rows], [t["err_part"]],
+                         tile=k_solve.ERR_THREADS)
+            self.control(k_solve.fold_tiles, self.B, [self.err_pstride, t["err_part"]],
+                         [out], tile=k_solve.ERR_THREADS)
+        else:
+            self.control(k_solve.fold_errors, self.B, [self.err_stride, rows], [out])
+
+    def _implicit_viscosity(self, c: _Step, g: dict, v_star, vbv, mu) -> torch.Tensor:
+        """The implicit laminar viscosity's velocities (kernels/viscosity.py): the
+        block-Jacobi preconditioned conjugate gradient on (I - dt L) v = v* from v*, per
+        scene until ||r|| / ||b|| <= Scene.tol_viscosity (or its iteration limit), as a
+        device-side loop (:meth:`solve`, key "viscosity"). Scenes without the model pass
+        v* through (their operator is the identity). Not differentiable (the step refuses
+        to record, :meth:`step`)."""
+        t, kv, N = self._t, self.kv, self.N
+        sid, live, lane, stride = t["sid"], t["live"], t["lane"], self.err_stride
+        dfac = 2.0 * (self.D + 2)
+        nb = [g["nbr"], g["count"], g["xb"]]
+        common = [g["rho_hat"], g["rho0"], mu, sid, t["period"], t["implicit"], t["visc_op"],
+                  live]
+        consts = [self.V0, self.h, self.sigma, self.dt, dfac]
+
+        def launch(kernel, inputs, outputs, dim=N):
+            self.control(kernel, dim, inputs, outputs)
+
+        def first() -> None:
+            launch(kv.init, [g["x"], v_star, *nb, vbv, g["bnbr"], g["bcount"], g["vol_b"],
+                             *common, lane, stride, *consts],
+                   [t["v_visc"], t["cg_r"], t["cg_z"], t["cg_p"], t["cg_pinv"],
+                    t["cg_rows"], t["cg_rows2"]])
+            self._scene_sums(t["cg_rows"], t["cg_rz"])
+            self._scene_sums(t["cg_rows2"], t["cg_bb"])
+            _, _, err = c.err_sum()
+            launch(kv.start_error, [t["cg_r"], g["rho0"], t["cg_bb"], t["counts"], sid, live,
+                                    lane, stride], [err])
+
+        def body() -> None:
+            launch(kv.apply, [g["x"], t["cg_p"], *nb, g["bnbr"], g["bcount"], g["vol_b"],
+                              *common, t["active"], lane, stride, *consts],
+                   [t["cg_ap"], t["cg_rows"]])
+            self._scene_sums(t["cg_rows"], t["cg_pap"])
+            _, _, err = c.err_sum()
+            launch(kv.update, [t["cg_p"], t["cg_ap"], t["cg_pinv"], g["rho0"], t["cg_rz"],
+                               t["cg_pap"], t["cg_bb"], t["counts"], sid, live, t["active"],
+                               lane, stride],
+                   [t["v_visc"], t["cg_r"], t["cg_z"], t["cg_rows"], err])
+            self._scene_sums(t["cg_rows"], t["cg_rz_new"])
+            launch(kv.direction, [t["cg_z"], t["cg_rz"], t["cg_rz_new"], sid, t["active"]],
+                   [t["cg_p"]])
+            launch(k_visc.keep_rz, [t["cg_rz_new"], t["active"]], [t["cg_rz"]], dim=self.B)
+
+        self.solve(c, "viscosity", (t["visc_tol"], t["visc_min"], t["visc_max"]), first, body)
+        # back into v*'s buffer: the pressure solves update their input buffer in place,
+        # and a captured solve loop reads the buffer its capture saw (v*'s)
+        t["v_star"].copy_(t["v_visc"])
+        return t["v_star"]
 
     def _wall_velocity(self, c: _Step, x, xb, vb, v) -> torch.Tensor:
         """The wall particles' velocities for the laminar viscosity [Nb, 3]
@@ -986,9 +1086,16 @@ class Engine:
         it_den, err_den = int(st[1, 0, b]), float(st[1, 1, b])
         it_div, err_div = int(st[0, 0, b]), float(st[0, 1, b])
         converged = self.pressure.converged(sc, it_div, err_div, it_den, err_den)
-        return {"density_iterations": it_den, "divergence_iterations": it_div,
+        info = {"density_iterations": it_den, "divergence_iterations": it_div,
                 "density_error": err_den, "divergence_error": err_div,
                 "converged": converged}
+        if sc.viscosity_model == "weiler2018":  # (its error: the squared relative residual)
+            it_vis, err_vis = int(st[2, 0, b]), math.sqrt(max(float(st[2, 1, b]), 0.0))
+            info["viscosity_iterations"] = it_vis
+            info["viscosity_error"] = err_vis
+            info["converged"] = converged and (it_vis < sc.max_iterations_viscosity
+                                               or err_vis <= sc.tol_viscosity)
+        return info
 
     def _build_grids(self, c: _Step, x: torch.Tensor) -> None:
         """The hash grids of the step's positions ``x`` (and of the moving bodies' at

@@ -37,11 +37,26 @@ model of the paper (``dfmm``), the previous-work baseline of Ren et al. 2014
 (mass-weighted mixture velocity; not volume conserving, see kernels/mixture.py), or
 ``none`` (fractions are advected with the particles and never exchanged)."""
 
-VISCOSITY_MODELS = ("artificial", "morris")
+VISCOSITY_MODELS = ("artificial", "morris", "weiler2018")
 """Viscosities selectable by ``Scene(viscosity_model=...)``: the paper's artificial
-viscosity (Eq. 13, constant ``Scene.viscosity`` times h c_s; the default) or the laminar
-SPH viscosity of Morris, Fox & Zhu (1997) with the phases' physical kinematic
-viscosities ``Scene.kinematic_viscosity`` [m^2/s] (see kernels/forces.py)."""
+viscosity (Eq. 13, constant ``Scene.viscosity`` times h c_s; the default), the explicit
+laminar SPH viscosity of Morris, Fox & Zhu (1997) with the phases' physical kinematic
+viscosities ``Scene.kinematic_viscosity`` [m^2/s] (see kernels/forces.py), or the
+implicit laminar viscosity of Weiler et al. (2018) with the same viscosities, solved by
+conjugate gradients (kernels/viscosity.py; no time-step limit of its own)."""
+
+IMPLICIT_OPERATORS = ("weiler", "morris")
+"""The viscous operator L the implicit viscosity (``viscosity_model="weiler2018"``)
+solves (I - dt L) v = v* with, ``Scene(implicit_operator=...)``: Weiler et al.'s (2018)
+velocity-component coupled 2 (d + 2) sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 +
+0.01 h^2) grad W_ij (the default), or the explicit laminar model's component-wise
+Morris et al. (1997) Laplacian. On a particle lattice with h = 2 spacings (the default
+support) Weiler's operator is too weak for shear by the lattice's kernel moments (0.65
+of the exact value in 2D: plane Poiseuille flow 54 % fast), Morris's is within 1 %; see
+docs/physics.md."""
+
+LAMINAR_MODELS = ("morris", "weiler2018")
+"""The viscosity models of the physical ``kinematic_viscosity``."""
 
 NO_SLIP = ("particles", "surface")
 """Where the laminar viscosity puts the walls' no-slip, ``Scene(no_slip=...)``: at the wall
@@ -317,10 +332,15 @@ class Scene:
         viscosity: artificial-viscosity constant alpha of Eq. 13 (dimensionless); read
             only by ``viscosity_model="artificial"``.
         viscosity_model: one of :data:`VISCOSITY_MODELS`: ``"artificial"`` (Eq. 13, the
-            default) or ``"morris"`` (laminar viscosity of the physical
-            ``kinematic_viscosity``; the artificial one is then off).
+            default), ``"morris"`` (explicit laminar viscosity of the physical
+            ``kinematic_viscosity``; the artificial one is then off; dt at most
+            :data:`MORRIS_DT_FACTOR` spacing^2 / nu) or ``"weiler2018"`` (the same
+            viscosities, implicit: Weiler et al. 2018, a conjugate-gradient solve per
+            step, for highly viscous phases; no viscous time-step limit; not
+            differentiable yet).
         kinematic_viscosity: kinematic viscosity nu_k of each phase [m^2/s] (K values,
-            e.g. 1e-6 for water); needed by ``viscosity_model="morris"``, which mixes
+            e.g. 1e-6 for water); needed by ``viscosity_model="morris"`` and
+            ``"weiler2018"``, which mix
             them as mu_i = sum_k alpha_ik rho_k nu_k; default None (zeros, unused; see
             :attr:`phase_kinematic_viscosity`).
         sound_speed: c_s of Eq. 13 [m/s]; default 10 x speed_scale.
@@ -329,6 +349,12 @@ class Scene:
         support_factor: h / spacing (default 2).
         tol_density: average relative density error the pressure solve stops at.
         tol_divergence: average ``dt * D(rho/rho0)/Dt`` the divergence solve stops at.
+        tol_viscosity: relative residual ||r|| / ||b|| (mass-weighted norms) the implicit
+            viscosity's conjugate gradient stops at (``viscosity_model="weiler2018"``).
+        max_iterations_viscosity: its iteration limit.
+        implicit_operator: one of :data:`IMPLICIT_OPERATORS`, the viscous operator of
+            the implicit viscosity: ``"weiler"`` (Weiler et al.'s coupled operator, the
+            default) or ``"morris"`` (the explicit laminar model's, solved implicitly).
         wcsph_compression: WCSPH's target compression eta; its sound speed is
             ``speed_scale / sqrt(eta)`` (the Tait stiffness follows from it).
         iisph_omega: relaxation of IISPH's Jacobi iterations.
@@ -396,6 +422,9 @@ class Scene:
     support_factor: float = 2.0
     tol_density: float = 1e-3
     tol_divergence: float = 1e-3
+    tol_viscosity: float = 1e-4
+    max_iterations_viscosity: int = 100
+    implicit_operator: str = "weiler"
     wcsph_compression: float = 0.01
     iisph_omega: float = 0.5
     min_iterations: int = 2
@@ -437,7 +466,8 @@ class Scene:
                 "below 1) and the pressure solve cannot hold the fluid; use support_factor "
                 f">= {MIN_SUPPORT_FACTOR} (the default 2 is the usual cubic-spline choice)"
             )
-        for name in ("Cm", "Dm", "viscosity", "tol_density", "tol_divergence"):
+        for name in ("Cm", "Dm", "viscosity", "tol_density", "tol_divergence",
+                     "tol_viscosity"):
             val = float(getattr(self, name))
             if not math.isfinite(val) or val < 0:
                 raise SceneError(f"{name} must be a non-negative number, got {val!r}")
@@ -465,6 +495,9 @@ class Scene:
                 f"{', '.join(WALL_PRESSURES)}"
             )
         self._check_kinematic_viscosity(dens)
+        if self.implicit_operator not in IMPLICIT_OPERATORS:
+            raise SceneError(f"implicit_operator={self.implicit_operator!r} is not known; "
+                             f"choose one of {', '.join(IMPLICIT_OPERATORS)}")
         if self.no_slip not in NO_SLIP:
             raise SceneError(f"no_slip={self.no_slip!r} is not known; choose one of "
                              f"{', '.join(NO_SLIP)}")
@@ -472,7 +505,7 @@ class Scene:
             raise SceneError(
                 f"mixture={self.mixture!r} is not known; choose one of {', '.join(MIXTURES)}"
             )
-        for name in ("min_iterations", "max_iterations"):
+        for name in ("min_iterations", "max_iterations", "max_iterations_viscosity"):
             set_(self, name, _integer(name, getattr(self, name), 1))
         if not (1 <= int(self.min_iterations) <= int(self.max_iterations)):
             raise SceneError(
@@ -672,9 +705,10 @@ class Scene:
         time-step limit."""
         nu = self.kinematic_viscosity
         if nu is None:
-            if self.viscosity_model == "morris":
+            if self.viscosity_model in LAMINAR_MODELS:
                 raise SceneError(
-                    "viscosity_model='morris' needs kinematic_viscosity: give each phase's "
+                    f"viscosity_model={self.viscosity_model!r} needs kinematic_viscosity: "
+                    "give each phase's "
                     f"kinematic viscosity in m^2/s ({len(dens)} values, e.g. water 1e-6)")
             return
         vals = tuple(float(c) for c in np.atleast_1d(np.asarray(nu, np.float64)))

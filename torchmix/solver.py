@@ -19,7 +19,7 @@ from .engine import (
     engine_for,
     step_frame,
 )
-from .scene import Scene
+from .scene import LAMINAR_MODELS, Scene
 from .state import State, require_state
 
 __all__ = ["step", "rollout", "Simulator", "SimulationError", "Params", "emit_rows",
@@ -91,9 +91,10 @@ class Simulator(torch.nn.Module):
 
     Parameters (``nn.Parameter``, float64): ``densities`` [K] kg/m^3, ``Cm`` [s],
     ``Dm`` [m^2/s], ``viscosity`` (dimensionless), ``gravity`` [D] m/s^2 and
-    ``kinematic_viscosity`` [K] m^2/s (with ``viscosity_model="morris"``, else None). Changing
-    them (e.g. ``sim.Cm.data.fill_(0.01)``) changes the physics of the next call, and
-    a loss on the returned state backpropagates to them (and to the input state).
+    ``kinematic_viscosity`` [K] m^2/s (with ``viscosity_model="morris"`` or
+    ``"weiler2018"``, else None; the latter is not differentiable yet). Changing them
+    (e.g. ``sim.Cm.data.fill_(0.01)``) changes the physics of the next call, and a loss
+    on the returned state backpropagates to them (and to the input state).
 
     ``sim(state, steps=1, checkpoint=False, pressure_gradient="unrolled")`` returns the
     state after ``steps`` steps; see :func:`rollout` and :meth:`Solver.step` for the
@@ -111,7 +112,7 @@ class Simulator(torch.nn.Module):
         self.viscosity = torch.nn.Parameter(torch.tensor(scene.viscosity, dtype=f))
         self.gravity = torch.nn.Parameter(torch.tensor(scene.gravity, dtype=f))
         self.kinematic_viscosity = None  # a parameter where the model reads it
-        if scene.viscosity_model == "morris":
+        if scene.viscosity_model in LAMINAR_MODELS:
             self.kinematic_viscosity = torch.nn.Parameter(
                 torch.tensor(scene.phase_kinematic_viscosity, dtype=f))
 

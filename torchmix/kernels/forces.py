@@ -87,7 +87,8 @@ def build(s):
         """v*_i of :func:`nonpressure` with gravity ``g`` (read by the mixture term), the
         body acceleration ``a0`` (gravity plus the scene's band force, :func:`body_accel`)
         and, for ``model`` 0, the artificial viscosity ``nu`` (h c_s), for ``model`` 1 the
-        laminar viscosity of the dynamic viscosities ``mu`` [N] (Pa s); ``per`` the
+        laminar viscosity of the dynamic viscosities ``mu`` [N] (Pa s), for ``model`` 2
+        none (the implicit laminar viscosity, kernels/viscosity.py, follows); ``per`` the
         periods of i's scene. The laminar model takes the walls' velocities from ``vbv``
         (:func:`wall_velocity`, or ``vb``), the artificial one from ``vb``."""
         xi = x[i]
@@ -105,7 +106,7 @@ def build(s):
             if model == 0:
                 p = pi_visc(vi - v[j], d, rhoi + rhoj, nu, eps)
                 a -= (V0 * rho0[j] * p) * gw
-            else:
+            elif model == 1:
                 a += (V0 * rho0[j] * wp.dot(d, gw)) * morris(vi - v[j], d, mui + mu[j],
                                                             rhoi * rhoj, eps_l)
             if use_mixture != 0:
@@ -117,7 +118,7 @@ def build(s):
             if model == 0:
                 p = pi_visc(vi - vb[b], d, s(2.0) * rhoi, nu, eps)
                 a -= (rho0[i] * vol_b[b] * p) * gw
-            else:
+            elif model == 1:
                 a += (rho0[i] * vol_b[b] * wp.dot(d, gw)) * morris(vi - vbv[b], d, s(2.0) * mui,
                                                                   rhoi * rhoi, eps_l)
         if use_mixture != 0:
@@ -173,7 +174,8 @@ def build(s):
         """v*_i = v_i + dt (g + visc + div tau_Dm + M_m) with the gravity, viscosity
         (``nu_h_cs`` = viscosity h c_s), mixture flag and viscosity model (0 artificial,
         1 laminar with the rows' dynamic viscosities ``mu`` [N], Pa s, read only by
-        model 1) of i's scene (tables [B], arrays so that their adjoints are returned);
+        model 1, 2 none here: the implicit solve of kernels/viscosity.py follows) of i's
+        scene (tables [B], arrays so that their adjoints are returned);
         the scene's band force ``band`` [B] m/s^2 across the plane ``band_at`` [B] m
         normal to ``band_axis`` [B] (-1: none) and its periods ``period`` [B] m."""
         i = wp.tid()
