@@ -513,6 +513,8 @@ def _physics_attrs(sample: Sample, sim: dict) -> dict[str, Any]:
         a.update(viscosity_model=sc.viscosity_model,
                  kinematic_viscosity=np.asarray(sc.phase_kinematic_viscosity),
                  no_slip=sc.no_slip)
+    if sc.viscosity_model == "weiler2018":  # the implicit viscosity's operator and rule
+        a.update(implicit_operator=sc.implicit_operator, tol_viscosity=sc.tol_viscosity)
     if sc.body_force is not None:
         f = sc.body_force
         a["body_force"] = json.dumps({"kind": "band", "acceleration": list(f.acceleration),
