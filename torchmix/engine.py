@@ -57,7 +57,15 @@ from .kernels import mixture as k_mixture
 from .kernels import neighbors as k_nbr
 from .kernels import solve as k_solve
 from .kernels import viscosity as k_visc
-from .scene import IMPLICIT_OPERATORS, LAMINAR_MODELS, VISCOSITY_MODELS, WALL_PRESSURES, Scene, check_memory, cubic_spline_sigma
+from .scene import (
+    IMPLICIT_OPERATORS,
+    LAMINAR_MODELS,
+    VISCOSITY_MODELS,
+    WALL_PRESSURES,
+    Scene,
+    check_memory,
+    cubic_spline_sigma,
+)
 
 __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GRAPHS",
            "STEP_GRAPHS",
