@@ -124,7 +124,7 @@ def _lattice_shear_factor(support_factor: float = 2.0, eps: float = 0.01) -> flo
 
 
 def test_poiseuille_weiler_operator_is_weak_on_the_lattice(device):
-    """Weiler et al.'s coupled operator (the default ``implicit_operator``) is stable at
+    """Weiler et al.'s coupled operator (``implicit_operator="weiler"``) is stable at
     10 x the explicit limit but, on the particle lattice of a channel with h = 2
     spacings, weak for shear by the lattice's kernel moments: the steady profile is
     faster than Poiseuille's by 1 / 0.641 (the factor of :func:`_lattice_shear_factor`;
@@ -227,3 +227,12 @@ def test_gradients_are_refused(device):
         tm.step(st)
     with torch.no_grad():
         tm.step(st)
+
+
+def test_the_default_operator_is_the_accurate_one():
+    """A default passes the known-answer checks: the implicit viscosity's default
+    operator is the Morris one (Poiseuille within 1 % above), not Weiler's (54 % fast on
+    the default lattice)."""
+    sc = scenes.poiseuille(spacing=DX, height=H, force=F, nu=NU, dt=10 * DT_LIMIT,
+                           viscosity_model="weiler2018")
+    assert sc.implicit_operator == "morris"

@@ -49,8 +49,8 @@ IMPLICIT_OPERATORS = ("weiler", "morris")
 """The viscous operator L the implicit viscosity (``viscosity_model="weiler2018"``)
 solves (I - dt L) v = v* with, ``Scene(implicit_operator=...)``: Weiler et al.'s (2018)
 velocity-component coupled 2 (d + 2) sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 +
-0.01 h^2) grad W_ij (the default), or the explicit laminar model's component-wise
-Morris et al. (1997) Laplacian. On a particle lattice with h = 2 spacings (the default
+0.01 h^2) grad W_ij, or the explicit laminar model's component-wise Morris et al.
+(1997) Laplacian (the default). On a particle lattice with h = 2 spacings (the default
 support) Weiler's operator is too weak for shear by the lattice's kernel moments (0.65
 of the exact value in 2D: plane Poiseuille flow 54 % fast), Morris's is within 1 %; see
 docs/physics.md."""
@@ -476,8 +476,9 @@ class Scene:
             viscosity's conjugate gradient stops at (``viscosity_model="weiler2018"``).
         max_iterations_viscosity: its iteration limit.
         implicit_operator: one of :data:`IMPLICIT_OPERATORS`, the viscous operator of
-            the implicit viscosity: ``"weiler"`` (Weiler et al.'s coupled operator, the
-            default) or ``"morris"`` (the explicit laminar model's, solved implicitly).
+            the implicit viscosity: ``"morris"`` (the explicit laminar model's, solved
+            implicitly: the default, Poiseuille within 1 %) or ``"weiler"`` (Weiler et
+            al.'s coupled operator: 0.64 of the shear viscosity on the default lattice).
         wcsph_compression: WCSPH's target compression eta; its sound speed is
             ``speed_scale / sqrt(eta)`` (the Tait stiffness follows from it).
         iisph_omega: relaxation of IISPH's Jacobi iterations.
@@ -553,7 +554,7 @@ class Scene:
     tol_divergence: float = 1e-3
     tol_viscosity: float = 1e-4
     max_iterations_viscosity: int = 100
-    implicit_operator: str = "weiler"
+    implicit_operator: str = "morris"
     wcsph_compression: float = 0.01
     iisph_omega: float = 0.5
     min_iterations: int = 2
