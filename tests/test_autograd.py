@@ -522,7 +522,7 @@ def test_cuda_op_gradcheck():
     def f(x, alpha, accel, rho_hat, rho0, rho_k, g, Cm, Dm):
         return ops.launch(k_mixture.F64.phase_exchange, c.n, [
             x, alpha, accel, cu["nbr"], cu["count"], rho_hat, rho0, table(rho_k),
-            sid(c).cuda(), g, Cm, Dm, ones(1).cuda(), c.V0, c.h, c.sigma, c.dt],
+            sid(c).cuda(), per().cuda(), g, Cm, Dm, ones(1).cuda(), c.V0, c.h, c.sigma, c.dt],
             [z(c.n, 3).cuda(), guard])[0]
     ins = [cu["x"], cu["alpha"], cu["accel"], cu["rho_hat"], cu["rho0"], cu["rho_k"],
            grav(c).cuda(), p1(0.02).cuda(), p1(0.002).cuda()]

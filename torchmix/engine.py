@@ -75,13 +75,13 @@ __all__ = ["Engine", "Frame", "Params", "SimulationError", "BatchError", "USE_GR
 
 # Captured graphs: the pressure solves as device-side loops (wp.capture_while) with no
 # host round trip per iteration; same floats as eager (they replay the same launches).
-# TORCHMIX_GRAPHS unset, "auto", "1" or "solve": the solves (CPU and CUDA); "step": on
-# CUDA the whole step's launches after the hash-grid builds as one graph (its solves
-# device loops inside; opt-in until the CUDA tests have passed with it: docs/batching.md);
-# "0": never (eager, one host read of the loop flag per Jacobi iteration).
+# TORCHMIX_GRAPHS unset, "auto" or "step": on CUDA the whole step's launches, its cell
+# grids' builds included, as one graph (its solves device loops inside), on the CPU the
+# solves; "1" or "solve": the solves only (CPU and CUDA); "0": never (eager, one host
+# read of the loop flag per Jacobi iteration). docs/batching.md.
 _GRAPHS_ENV = os.environ.get("TORCHMIX_GRAPHS", "auto")
 USE_GRAPHS: bool = _GRAPHS_ENV != "0"
-STEP_GRAPHS: bool = _GRAPHS_ENV == "step"
+STEP_GRAPHS: bool = _GRAPHS_ENV in ("auto", "step")
 # CUDA threads per block of the per-particle launches (TORCHMIX_BLOCK_DIM; Warp's 256 by
 # default): a tuning knob for benchmarks, the floats do not depend on it
 BLOCK_DIM: int = int(os.environ.get("TORCHMIX_BLOCK_DIM", "256"))

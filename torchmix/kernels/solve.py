@@ -95,7 +95,7 @@ ERR_TILE = 2048
 """Rows per block of the CUDA error sums (the row stride is a multiple of it)."""
 ERR_FOLD = 256
 """Block sums per tile of their fold (the block count's stride is a multiple of it)."""
-ERR_THREADS = int(os.environ.get("TORCHMIX_ERR_THREADS", "64"))
+ERR_THREADS = int(os.environ.get("TORCHMIX_ERR_THREADS", "256"))
 """Threads per block of the tiled error sums (TORCHMIX_ERR_THREADS: a tuning knob; the
 sums' floats depend on it, the same alone and in a batch for any value)."""
 
