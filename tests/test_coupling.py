@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import cpu_only
 
 import torchmix as tm
 from torchmix import batch as tb
@@ -39,7 +40,7 @@ def _rows(sc):
     return rows, fluid
 
 
-def test_floating_body_archimedes_shape_and_no_interpenetration():
+def test_floating_body_archimedes_shape_and_no_interpenetration(device):
     """Reference: submerged fraction rho_b / rho_w = 0.5 within 5 %; shape error < 2 %;
     no water inside the body; water volume exact. (CPU ~50 s.)"""
     sp = 0.01
@@ -47,14 +48,14 @@ def test_floating_body_archimedes_shape_and_no_interpenetration():
                                  damping=20.0)
     rows, fluid = _rows(sc)
     X = sc.initial_x[rows]
-    s = sc.initial_state(dtype=torch.float32)
+    s = sc.initial_state(device=device, dtype=torch.float32)
     water0 = float(s.alpha[:, 0].double().sum())
     n = int(round(1.6 / sc.dt))
     subs, shapes, inside = [], [], []
     for i in range(n):
         s = tm.step(s)
         if i % 10 == 0 or i == n - 1:
-            x = s.x.double().numpy()
+            x = s.x.double().cpu().numpy()
             shapes.append(shape_error(X, x[rows]))
             inside.append(inside_count(X, x[rows], x[fluid], 0.25 * sp))
             if float(s.t) > 1.2:
@@ -66,11 +67,11 @@ def test_floating_body_archimedes_shape_and_no_interpenetration():
     assert max(shapes) < 0.02, f"shape error {max(shapes):.2e}"
     assert max(inside) == 0, f"{max(inside)} water particles inside the body"
     assert float(s.alpha[:, 0].double().sum()) == water0
-    assert torch.equal(s.alpha[rows], torch.eye(2, dtype=s.dtype)[[1] * len(rows)])
+    assert torch.equal(s.alpha[rows], torch.eye(2, dtype=s.dtype, device=device)[[1] * len(rows)])
     assert s.R is not None and s.R.shape == (sc.capacity, 2, 2)
 
 
-def test_floating_body_3d_smoke():
+def test_floating_body_3d_smoke(device):
     """3D (the quaternion rotation warm-started from State.R): a coarse block dropped
     onto water for 40 steps keeps its shape within 1 % with no water inside it, R stays
     a rotation. Not an Archimedes check (4 particles of body height: docs/solids.md).
@@ -80,15 +81,15 @@ def test_floating_body_3d_smoke():
                                  drop=0.02)
     rows, fluid = _rows(sc)
     X = sc.initial_x[rows]
-    s = sc.initial_state(dtype=torch.float32)
+    s = sc.initial_state(device=device, dtype=torch.float32)
     for _ in range(40):
         s = tm.step(s)
-    x = s.x.double().numpy()
+    x = s.x.double().cpu().numpy()
     assert float(s.v[rows, 2].mean()) < -0.1  # it is falling / entering the water
     assert shape_error(X, x[rows]) < 0.01
     assert inside_count(X, x[rows], x[fluid], 0.25 * sp) == 0
     R = s.R[rows].double()
-    eye = torch.eye(3, dtype=torch.float64).expand_as(R)
+    eye = torch.eye(3, dtype=torch.float64, device=device).expand_as(R)
     assert float((R @ R.transpose(1, 2) - eye).abs().max()) < 1e-5
 
 
@@ -96,20 +97,20 @@ def _tank(sp=0.02, **kw):
     return tm.scenes.solid_tank(spacing=sp, Cm=0.01, Dm=1e-3, **kw)
 
 
-def test_solid_tank_phase_volume_drift_and_solid_fractions():
+def test_solid_tank_phase_volume_drift_and_solid_fractions(device):
     """Reference: per-liquid volume drift < 1e-5 relative with a solid present (dfmm
     exchange on between the liquids, none with the solid); solid rows stay one-hot.
     (CPU ~15 s.)"""
     sc = _tank()
     rows, fluid = _rows(sc)
-    s = sc.initial_state(dtype=torch.float64)
+    s = sc.initial_state(device=device, dtype=torch.float64)
     v0 = s.phase_volume()
     for _ in range(120):
         s = tm.step(s)
     v1 = s.phase_volume()
     drift = ((v1[:2] - v0[:2]).abs() / v0[:2]).max().item()
     assert drift < 1e-5, f"liquid volume drift {drift:.2e}"
-    assert torch.equal(s.alpha[rows, 2], torch.ones(len(rows), dtype=s.dtype))
+    assert torch.equal(s.alpha[rows, 2], torch.ones(len(rows), dtype=s.dtype, device=device))
     assert float(s.alpha[fluid, 2].abs().max()) == 0.0
     # the liquids did exchange (the test would pass trivially otherwise)
     a = s.alpha[fluid, :2]
@@ -118,7 +119,7 @@ def test_solid_tank_phase_volume_drift_and_solid_fractions():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_solid_scene_alone_equals_batched(dtype):
+def test_solid_scene_alone_equals_batched(dtype, device):
     """Reference: bitwise equality of a floating body, a solid tank and a fluid dam break
     stepped alone and as one batch (each body solves its own CG). (CPU ~20 s.)"""
     sp, dt = 0.02, 0.004
@@ -127,8 +128,8 @@ def test_solid_scene_alone_equals_batched(dtype):
     b = _tank(sp, dt=dt)
     c = tm.scenes.dam_break(2, spacing=sp, container=(0.5, 0.4), column=(0.2, 0.2), dt=dt)
     scs = [a, b, c]
-    bs = tb.BatchedScene.from_scenes(scs).initial_state(dtype=dtype)
-    alone = [sc.initial_state(dtype=dtype) for sc in scs]
+    bs = tb.BatchedScene.from_scenes(scs).initial_state(device=device, dtype=dtype)
+    alone = [sc.initial_state(device=device, dtype=dtype) for sc in scs]
     for _ in range(12):
         bs = tb.step(bs)
         alone = [tm.step(st) for st in alone]
@@ -140,9 +141,11 @@ def test_solid_scene_alone_equals_batched(dtype):
             assert st.info["elastic_iterations"] == o.info["elastic_iterations"]
         else:
             assert o.R is None and st.R is None
-    assert float((alone[0].R[_rows(a)[0]] - torch.eye(2, dtype=dtype)).abs().max()) > 0
+    eye = torch.eye(2, dtype=dtype, device=device)
+    assert float((alone[0].R[_rows(a)[0]] - eye).abs().max()) > 0
 
 
+@cpu_only("builds its float64 inputs on the CPU; the elastic adjoint on CUDA is not covered yet")
 def test_step_gradient_with_solid_matches_finite_differences():
     """Reference: torch.autograd.gradcheck of one float64 step (x, v, densities) of a
     coarse floating body, the elastic pass included (its implicit adjoint), fixed
@@ -173,6 +176,7 @@ def test_step_gradient_with_solid_matches_finite_differences():
     assert gradcheck(f, inputs, fast_mode=False)
 
 
+@cpu_only("builds its float64 inputs on the CPU; the elastic adjoint on CUDA is not covered yet")
 def test_simulator_solid_material_gradients_match_finite_differences():
     """Reference: d loss / d (E, nu, solid density) of a 2-step float64 rollout through
     tm.Simulator (its youngs_modulus, poisson_ratio, densities parameters) against
