@@ -504,3 +504,49 @@ def test_float32_matches_float64():
     disp = float((out[F64] - X).abs().max())
     assert disp > 1e-4
     assert float((out[torch.float32] - out[F64]).abs().max()) < 1e-4 * disp
+
+
+# -- plasticity (Bargteil et al. 2007) -----------------------------------------------------
+def _press_release(strain, yield_strain=0.03):
+    """A 2D block 0.2 x 0.1 m (20 x 10 particles, E = 1 MPa, nu = 0.3, yield strain
+    ``yield_strain``, flow rate 100 1/s, plastic strain cap 0.5), bottom row clamped: its
+    top row pushed down by ``strain`` of the height over 0.1 s and held 0.05 s (a plate),
+    then released (the top row free) for 0.3 s (damping 20 1/s, dt = 1 ms). Returns the
+    height change relative to the rest height while held and after the release, and the
+    largest plastic strain."""
+    dx, nx, ny = 0.01, 20, 10
+    X = grid(nx, ny, dx)
+    bottom, top = X[:, 1] < dx, X[:, 1] > (ny - 1) * dx
+    kw = dict(gravity=[0.0, 0.0], damping=20.0, yield_strain=yield_strain, flow_rate=100.0,
+              max_plastic_strain=0.5)
+    press = ElasticSolid(X, dx, 1e6, 0.3, 1000.0, fixed=bottom | top, **kw)
+    free = ElasticSolid(X, dx, 1e6, 0.3, 1000.0, fixed=bottom, **kw)
+    st = press.initial_state()
+    vel = torch.zeros_like(X)
+    vel[top, 1] = -strain * (ny - 1) * dx / 0.1
+    for _ in range(100):
+        st = press.step(st, 1e-3, fixed_velocity=vel)
+    for _ in range(50):
+        st = press.step(st, 1e-3)
+    rest = (ny - 1) * dx
+    held = float(st.x[top, 1].mean() - st.x[bottom, 1].mean()) / rest - 1.0
+    for _ in range(300):  # released: the same state, the top row free
+        st = free.step(st, 1e-3)
+    height = float(st.x[top, 1].mean() - st.x[bottom, 1].mean())
+    eps = float(st.eps_p.flatten(1).norm(dim=1).max())
+    return held, height / rest - 1.0, eps
+
+
+def test_plastic_block_below_yield_returns_above_yield_stays():
+    """Reference (Bargteil et al. 2007's flow rule, issue #17): a block pressed by 1 %
+    (deviatoric strain below the yield strain 3 %) returns to its height within 1 % once
+    released, with no plastic strain; pressed by 10 % (above yield) it keeps a permanent
+    compression of more than 3 % of its height."""
+    held_low, dh_low, eps_low = _press_release(0.01)
+    held_high, dh_high, eps_high = _press_release(0.10)
+    assert held_low == pytest.approx(-0.01, abs=1e-4)  # the plate did press
+    assert held_high == pytest.approx(-0.10, abs=1e-3)
+    print(f"height after release: pressed 1 %: {100 * dh_low:+.2f} % (eps_p {eps_low:.1e}); "
+          f"pressed 10 %: {100 * dh_high:+.2f} % (eps_p {eps_high:.3f})")
+    assert abs(dh_low) < 0.01 and eps_low == 0.0
+    assert dh_high < -0.03 and eps_high > 0.01
