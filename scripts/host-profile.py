@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import os
 import pstats
 import time
 
@@ -49,19 +50,15 @@ def main() -> None:
     dev = torch.device(a.device)
     cuda = dev.type == "cuda"
 
-    def sync():
-        if cuda:
-            torch.cuda.synchronize(dev)
-
     sc = scene_of(a)
     s = sc.initial_state(device=dev)
     for _ in range(a.warmup):
         s = torchmix.step(s)
-    sync()
+    _sync(dev)
     t0 = time.perf_counter()
     for _ in range(a.steps):
         s = torchmix.step(s)
-    sync()
+    _sync(dev)
     wall = (time.perf_counter() - t0) / a.steps * 1e3
 
     # host time before the read, and the read's wait (Engine._check wrapped)
@@ -90,9 +87,9 @@ def main() -> None:
             gpu += e0.elapsed_time(e1)
     eng.Engine._check = check
     name = torch.cuda.get_device_name(dev) if cuda else "CPU"
-    knobs = " ".join(f"{k}={eng.os.environ[k]}" for k in
+    knobs = " ".join(f"{k}={os.environ[k]}" for k in
                      ("TORCHMIX_GRAPHS", "TORCHMIX_BLOCK_DIM", "TORCHMIX_ERR_THREADS")
-                     if k in eng.os.environ)
+                     if k in os.environ)
     print(f"{sc.name}: {s.x.shape[0]:,} particles, {dev} ({name}) {knobs}")
     print(f"wall {wall:.3f} ms/step | GPU span {gpu / a.steps:.3f} ms/step | host before the "
           f"read {spans['host'] / a.steps * 1e3:.3f} ms/step | wait in the read "
@@ -105,10 +102,15 @@ def main() -> None:
     prof.enable()
     for _ in range(a.steps):
         s = torchmix.step(s)
-    sync()
+    _sync(dev)
     prof.disable()
     st = pstats.Stats(prof)
     st.sort_stats("tottime").print_stats(a.top)
+
+
+def _sync(dev) -> None:
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
 
 
 def sweep(sc, dev, a) -> None:
@@ -124,11 +126,11 @@ def sweep(sc, dev, a) -> None:
         s = sk.initial_state(device=dev)
         for _ in range(a.warmup):
             s = torchmix.step(s)
-        torch.cuda.synchronize(dev) if dev.type == "cuda" else None
+        _sync(dev)
         t0 = time.perf_counter()
         for _ in range(a.steps):
             s = torchmix.step(s)
-        torch.cuda.synchronize(dev) if dev.type == "cuda" else None
+        _sync(dev)
         ms.append((time.perf_counter() - t0) / a.steps * 1e3)
         ks.append(s.info[0]["density_iterations"] if isinstance(s.info, list)
                   else s.info["density_iterations"])

@@ -124,9 +124,10 @@ def memory(scene, device: torch.device, top: int = 12) -> list[str]:
             f"{device_name(device)}: {total / n:.0f} bytes of engine buffers per fluid particle",
             "| buffer | shape | dtype | bytes/particle | share |", "|---|---|---|---|---|"]
     for name, b in items[:top]:
-        t = eng._t[name]
-        rows.append(f"| {name} | {list(t.shape)} | {str(t.dtype).removeprefix('torch.')} "
-                    f"| {b / n:.0f} | {100 * b / total:.1f}% |")
+        t = eng._t.get(name)  # (none for the cell grids: several buffers each)
+        shape, dtype = ("cell grid", "") if t is None else (
+            list(t.shape), str(t.dtype).removeprefix("torch."))
+        rows.append(f"| {name} | {shape} | {dtype} | {b / n:.0f} | {100 * b / total:.1f}% |")
     rest = sum(b for _, b in items[top:])
     rows.append(f"| {len(items) - top} others | | | {rest / n:.0f} | {100 * rest / total:.1f}% |")
     return rows

@@ -1274,7 +1274,8 @@ class Engine:
 
     def memory(self) -> dict[str, int]:
         """Bytes of each persistent buffer and table of the engine (torch tensors; each
-        storage counted once, under its first name). Warp's hash grids are not in it."""
+        storage counted once, under its first name), and of its cell grids ("grid",
+        "bgrid")."""
         seen: set[int] = set()
         out: dict[str, int] = {}
         for name, t in self._t.items():
@@ -1283,6 +1284,9 @@ class Engine:
                 continue
             seen.add(ptr)
             out[name] = t.untyped_storage().nbytes()
+        for name, g in (("grid", self.grid), ("bgrid", self.bgrid)):
+            if g is not None:
+                out[name] = g.nbytes()
         return out
 
     def guard_count(self) -> int:
